@@ -1,0 +1,187 @@
+"""The `auv-replay` command line: parse, call the package functions, print. Thin on purpose.
+
+Heavy modules (numba, scipy, rerun) are imported inside the commands so --help stays instant.
+Every AuvReplayError becomes one line on stderr and its exit code; see DESIGN.md section 6.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import AuvReplayError, BadInputError
+
+log = logging.getLogger("auv_replay")
+
+
+def _floats(text: str, n: int, option: str, what: str) -> tuple[float, ...]:
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != n or not all(math.isfinite(v) for v in values):
+        raise BadInputError(f"{option}: expected {what}, got {text!r}")
+    return values
+
+
+def _controller_rate(text: str) -> float | None:
+    if str(text).lower() in ("continuous", "cont", "none"):
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = float("nan")
+    if not (rate > 0 and math.isfinite(rate)):
+        raise BadInputError(f"--controller-rate: expected a rate in Hz or 'continuous', got {text!r}")
+    return rate
+
+
+def load_vehicle(spec: str):
+    """'medusa' or a JSON file of VehicleParams (as written by `fit -o`)."""
+    from sim import MEDUSA, VehicleParams
+
+    if spec.lower() == "medusa":
+        return MEDUSA
+    path = Path(spec)
+    if not path.is_file():
+        raise BadInputError(f"--vehicle: {spec!r} is neither 'medusa' nor an existing JSON file")
+    try:
+        return VehicleParams.load(path)
+    except (ValueError, OSError) as exc:
+        raise BadInputError(f"{path}: {exc}") from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="auv-replay")
+@click.option("-v", "--verbose", count=True, help="More detail on stderr; -v also shows tracebacks of internal errors.")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
+    """Calibrate, fit and replay single-thruster emergency homing of MEDUSA-class vehicles."""
+    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(level=level, format="auv-replay: %(levelname)s: %(message)s", stream=sys.stderr, force=True)
+    logging.captureWarnings(True)
+    ctx.obj = {"verbose": verbose, "quiet": quiet}
+
+
+@cli.command()
+@click.option("--vehicle", default="medusa", show_default=True, help="'medusa' (Table 2) or a model JSON file.")
+@click.option("--law", type=click.Choice(["constant", "direction", "homing"]), default="homing", show_default=True)
+@click.option("--a0", type=float, default=66.0, show_default=True, help="Mean port command [%].")
+@click.option("--da", type=float, default=33.0, show_default=True, help="Switching amplitude [%].")
+@click.option("--dpsi", type=float, default=-90.0, show_default=True, help="Onboard offset estimate Δψ̂ [deg] (homing).")
+@click.option("--axis", type=float, default=0.0, show_default=True, help="Switching axis σ [deg] (direction law; 0 is law 11).")
+@click.option("--target", default=None, help="Homing target N,E [m].")
+@click.option("--start", default="0,0,0", show_default=True, help="Start N,E [m] and heading [deg].")
+@click.option("--current", default="0,0", show_default=True, help="Constant current N,E [m/s].")
+@click.option("--duration", type=float, default=600.0, show_default=True, help="Seconds to simulate.")
+@click.option("--controller-rate", default="10", show_default=True, help="Controller rate [Hz] or 'continuous'.")
+@click.option("--fault-at", type=float, default=None, help="Starboard fault time [s]; before it a twin-thruster transit runs.")
+@click.option("--heading", type=float, default=None, help="Transit heading [deg] before the fault (default: toward the target).")
+@click.option("--surge", type=float, default=50.0, show_default=True, help="Transit surge command [%] before the fault.")
+@click.option("--output-rate", type=float, default=10.0, show_default=True, help="Rows per second in the output.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the run, stored with it.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="Output file (.csv).")
+def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration, controller_rate,
+             fault_at, heading, surge, output_rate, seed, output):
+    """Simulate a run of the model and write it as a log."""
+    from sim import ConstantLaw, DirectionLaw, HomingLaw, Mission, NominalLaw, limit_cycle
+    from sim import simulate as run
+
+    params = load_vehicle(vehicle)
+    rate = _controller_rate(controller_rate)
+    sn, se, spsi = _floats(start, 3, "--start", "N,E,PSI_DEG (metres, metres, degrees)")
+    cur = _floats(current, 2, "--current", "N,E in m/s")
+    tgt = _floats(target, 2, "--target", "N,E in metres") if target is not None else None
+    if not duration > 0:
+        raise BadInputError(f"--duration: must be positive, got {duration}")
+    if not output_rate > 0:
+        raise BadInputError(f"--output-rate: must be positive, got {output_rate}")
+    if law != "constant":
+        if da < 0:
+            raise BadInputError(f"--da: must be >= 0, got {da}")
+        if da > a0:
+            raise BadInputError(f"--da: {da} exceeds --a0 {a0}; the low command a0-da would reverse the thruster")
+        if a0 + da > 100:
+            raise BadInputError(f"--a0/--da: a0+da = {a0 + da} exceeds the command range of 100")
+    if law == "homing" and tgt is None:
+        raise BadInputError("--target: the homing law needs a target N,E in metres")
+    if law == "constant":
+        emergency = ConstantLaw(a0)
+    elif law == "direction":
+        emergency = DirectionLaw(a0, da, math.radians(axis))
+    else:
+        emergency = HomingLaw(a0, da, math.radians(dpsi), tgt)
+    if fault_at is not None:
+        if not 0 <= fault_at < duration:
+            raise BadInputError(f"--fault-at: must lie within [0, --duration), got {fault_at}")
+        if heading is not None:
+            nominal = NominalLaw(a_surge=surge, heading=math.radians(heading))
+        elif tgt is not None:
+            nominal = NominalLaw(a_surge=surge, waypoint=tgt)
+        else:
+            nominal = NominalLaw(a_surge=surge, heading=math.radians(spsi))
+        the_law = Mission(nominal, fault_at, emergency)
+    else:
+        the_law = emergency
+    if law != "constant" and a0 - da > 0 and math.hypot(*cur) > 0:
+        v_f = limit_cycle(params, a0, da, controller_rate=rate if rate is not None else 10.0).v_f
+        if math.hypot(*cur) >= v_f:
+            log.warning("--current: %.3f m/s is at least the vehicle's drift speed V_f = %.3f m/s at a0=%g, da=%g; "
+                        "it cannot make headway against it", math.hypot(*cur), v_f, a0, da)
+    traj = run(params, the_law, start=(sn, se, math.radians(spsi)), duration=duration, current=cur,
+               controller_rate=rate, output_rate=output_rate)
+    traj.attrs["scenario"]["seed"] = seed
+    traj.attrs["scenario"]["target"] = list(tgt) if tgt is not None else None
+    traj.attrs["scenario"]["fault_at"] = fault_at
+    from .simulate_out import write_simulation
+
+    path = write_simulation(traj, output)
+    ev = traj.attrs["switch_events"]
+    msg = f"wrote {path}: {len(traj)} rows over {duration:g} s, {traj.attrs['switches']} switches"
+    if ev["t"]:
+        msg += f", last switch at {ev['t'][-1]:.1f} s"
+    if tgt is not None:
+        msg += f", final distance to target {math.hypot(traj.x.iloc[-1] - tgt[0], traj.y.iloc[-1] - tgt[1]):.1f} m"
+    if traj.attrs["sliding_intervals"]:
+        total = sum(b - a for a, b in traj.attrs["sliding_intervals"])
+        msg += f"; sliding (Zeno) switching in {len(traj.attrs['sliding_intervals'])} interval(s), {total:.1f} s in all"
+    click.echo(msg)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the click group and map errors to exit codes."""
+    verbose = any(a in ("-v", "--verbose") or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in (argv or sys.argv[1:]))
+    try:
+        cli.main(args=argv, prog_name="auv-replay", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("auv-replay: aborted", err=True)
+        sys.exit(1)
+    except AuvReplayError as exc:
+        click.echo(f"auv-replay: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        click.echo("auv-replay: interrupted", err=True)
+        sys.exit(130)
+    except BrokenPipeError:
+        sys.exit(1)
+    except Exception as exc:  # an internal error: one line, traceback with -v
+        if verbose:
+            raise
+        click.echo(f"auv-replay: internal error: {type(exc).__name__}: {exc} (run with -v for the traceback)", err=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""Steady-state analysis of the model: the equilibrium (7)-(9) under a constant command, the
+limit cycle of law (11) by the paper's averaging procedure, and the bound D_max of Theorem 2.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import root
+
+from .laws import DirectionLaw
+from .params import VehicleParams
+from .simulate import DEFAULT_CONTROLLER_RATE, DEFAULT_DT, simulate
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """Steady turning under constant a_p (a_s = 0): speeds [m/s, rad/s] and circle radius [m]."""
+
+    a_p: float
+    u: float
+    v: float
+    r: float
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.u, self.v)
+
+    @property
+    def radius(self) -> float:
+        return self.speed / abs(self.r) if self.r != 0 else math.inf
+
+
+def equilibrium(params: VehicleParams, a0: float) -> Equilibrium:
+    """Solve (7)-(9) for the steady state under a constant port command a0 (a_s = 0)."""
+    p = params
+    F = p.K * abs(a0) * a0
+    if F == 0:
+        return Equilibrium(a0, 0.0, 0.0, 0.0)
+    sgn = math.copysign(1.0, F)
+
+    def residual(z):
+        u, v, r = z
+        d_u = -p.X_u - p.X_uu * abs(u)
+        d_v = -p.Y_v - p.Y_vv * abs(v)
+        d_r = -p.N_r - p.N_rr * abs(r)
+        return [
+            -p.m_v * v * r + d_u * u - F,  # (7)
+            p.m_u * u * r + d_v * v,  # (8)
+            -p.m_uv * u * v + d_r * r - p.L * F,  # (9)
+        ]
+
+    def quad_root(lin: float, quad: float, rhs: float) -> float:
+        # lin*z + quad*z^2 = rhs for z >= 0 (the drag law along one axis)
+        if quad == 0:
+            return rhs / lin
+        return (-lin + math.sqrt(lin * lin + 4 * quad * rhs)) / (2 * quad)
+
+    u0 = sgn * quad_root(-p.X_u, -p.X_uu, abs(F))
+    r0 = sgn * quad_root(-p.N_r, -p.N_rr, p.L * abs(F))
+    v0 = -sgn * quad_root(-p.Y_v, -p.Y_vv, p.m_u * abs(u0 * r0))
+    sol = root(residual, [u0, v0, r0], method="hybr", options={"xtol": 1e-13})
+    if not sol.success or not np.all(np.isfinite(sol.x)):
+        raise ArithmeticError(f"equilibrium (7)-(9) did not converge for a0={a0}: {sol.message}")
+    u, v, r = (float(z) for z in sol.x)
+    return Equilibrium(a0, u, v, r)
+
+
+@dataclass(frozen=True)
+class LimitCycle:
+    """Average motion under law (11)/(22) after the transient.
+
+    delta_psi [rad] is the direction of the mean velocity relative to the switching axis;
+    v_f, v_xf, v_yf [m/s] (x North, y East, for axis 0); period [s]; cycles averaged;
+    transient_end [s]; v_max [m/s] and r_min [rad/s] over the cycle; d_max [m] of Theorem 2.
+    """
+
+    a0: float
+    da: float
+    controller_rate: float | None
+    delta_psi: float
+    v_f: float
+    v_xf: float
+    v_yf: float
+    period: float
+    cycles: int
+    transient_end: float
+    v_max: float
+    r_min: float
+    d_max: float
+
+
+def limit_cycle(
+    params: VehicleParams,
+    a0: float,
+    da: float,
+    controller_rate: float | None = DEFAULT_CONTROLLER_RATE,
+    dt: float = DEFAULT_DT,
+    min_cycles: int = 40,
+    current: tuple[float, float] = (0.0, 0.0),
+) -> LimitCycle:
+    """The paper's averaging procedure (Remark 3) applied to the model.
+
+    Law (11) from rest; the transient ends at the first up-switch after which every
+    period stays within tolerance of the settled period (1e-5 relative for the continuous
+    law, one controller tick for a discrete one); the displacement is then averaged over
+    whole switching periods.
+    """
+    if not a0 - da > 0:
+        raise ValueError(f"law (11) needs a0 - da > 0 to keep turning; got a0={a0}, da={da}")
+    r_hi = equilibrium(params, a0 + da).r
+    r_lo = equilibrium(params, a0 - da).r
+    if r_hi <= 0 or r_lo <= 0:
+        raise ValueError("law (11) needs both commands to turn the vehicle clockwise")
+    period_est = math.pi / r_hi + math.pi / r_lo
+    duration = (min_cycles + 12) * period_est
+    traj = simulate(params, DirectionLaw(a0, da, 0.0), duration=duration, current=current,
+                    controller_rate=controller_rate, dt=dt, output_rate=20.0)
+    ev = traj.attrs["switch_events"]
+    mode = np.asarray(ev["mode"])
+    up = mode > 0
+    t_up = np.asarray(ev["t"])[up]
+    x_up = np.asarray(ev["x"])[up]
+    y_up = np.asarray(ev["y"])[up]
+    if t_up.size < 6:
+        raise ArithmeticError(f"law (11) produced only {t_up.size} up-switches in {duration:.0f} s")
+    periods = np.diff(t_up)
+    settled = float(np.median(periods[periods.size // 2:]))
+    tol = 1e-5 * settled if controller_rate is None else 1.0 / controller_rate + 1e-9
+    bad = np.nonzero(np.abs(periods - settled) > tol)[0]
+    i0 = int(bad[-1]) + 1 if bad.size else 0
+    if t_up.size - 1 - i0 < 3:
+        raise ArithmeticError("law (11) did not settle into a limit cycle")
+    span = t_up[-1] - t_up[i0]
+    v_xf = (x_up[-1] - x_up[i0]) / span
+    v_yf = (y_up[-1] - y_up[i0]) / span
+    seg = traj[(traj.t >= t_up[i0]) & (traj.t <= t_up[-1])]
+    v_max = float(np.max(np.hypot(seg.u, seg.v)))
+    r_min = float(np.min(seg.r))
+    return LimitCycle(
+        a0=a0,
+        da=da,
+        controller_rate=controller_rate,
+        delta_psi=math.atan2(v_yf, v_xf),
+        v_f=math.hypot(v_xf, v_yf),
+        v_xf=v_xf,
+        v_yf=v_yf,
+        period=span / (t_up.size - 1 - i0),
+        cycles=t_up.size - 1 - i0,
+        transient_end=float(t_up[i0]),
+        v_max=v_max,
+        r_min=r_min,
+        d_max=2 * math.pi * v_max / r_min if r_min > 0 else math.inf,
+    )
+
+
+def d_max(params: VehicleParams, a0: float, da: float, controller_rate: float | None = DEFAULT_CONTROLLER_RATE) -> float:
+    """D_max = 2 pi V_max / r_min of Theorem 2 [m]: the largest diameter of one turn."""
+    return limit_cycle(params, a0, da, controller_rate).d_max
+
+
+def effective_switches(traj, hold_s: float = 0.05) -> np.ndarray:
+    """Switch times [s] once every command level held for less than hold_s is removed.
+
+    A level held that briefly (a grazing contact with the switching surface, lasting
+    milliseconds) cannot move the vehicle and no 10 Hz controller could see it; removing it
+    drops the switch into it and the switch out of it. Sliding at step resolution is kept.
+    """
+    ev = traj.attrs.get("switch_events", {})
+    t = [float(v) for v in ev.get("t", [])]
+    i = 0
+    while i < len(t) - 1:
+        if t[i + 1] - t[i] < hold_s:
+            del t[i:i + 2]
+            i = max(i - 1, 0)
+        else:
+            i += 1
+    return np.asarray(t)
