@@ -86,10 +86,21 @@ def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
 @click.option("--heading", type=float, default=None, help="Transit heading [deg] before the fault (default: toward the target).")
 @click.option("--surge", type=float, default=50.0, show_default=True, help="Transit surge command [%] before the fault.")
 @click.option("--output-rate", type=float, default=10.0, show_default=True, help="Rows per second in the output.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the run, stored with it.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="Output file (.csv).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise, stored with the run.")
+@click.option("--gps-rate", type=float, default=5.0, show_default=True, help="GPS fixes per second (.mcap).")
+@click.option("--gps-noise", type=float, default=0.5, show_default=True, help="GPS noise per axis [m] (.mcap).")
+@click.option("--gps-dropouts", type=float, default=0.0, show_default=True, help="GPS dropouts per minute (.mcap).")
+@click.option("--compass-rate", type=float, default=10.0, show_default=True, help="Compass (and navigation) rate [Hz].")
+@click.option("--compass-noise", type=float, default=1.0, show_default=True, help="Compass noise [deg] (.mcap).")
+@click.option("--dvl-rate", type=float, default=None, help="Log surge/sway from a DVL at this rate [Hz] (.mcap).")
+@click.option("--command-rate", type=float, default=10.0, show_default=True, help="Thruster command logging rate [Hz].")
+@click.option("--origin", default="38.70,-9.20", show_default=True, help="LAT,LON of the NED origin (.mcap).")
+@click.option("--name", "vehicle_name", default="medusa", show_default=True, help="Vehicle name in the topics (.mcap).")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True,
+              help="Output file: .csv (noiseless canonical table) or .mcap (ROS 2 sensor log).")
 def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration, controller_rate,
-             fault_at, heading, surge, output_rate, seed, output):
+             fault_at, heading, surge, output_rate, seed, gps_rate, gps_noise, gps_dropouts, compass_rate,
+             compass_noise, dvl_rate, command_rate, origin, vehicle_name, output):
     """Simulate a run of the model and write it as a log."""
     from sim import ConstantLaw, DirectionLaw, HomingLaw, Mission, NominalLaw, limit_cycle
     from sim import simulate as run
@@ -135,6 +146,26 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
         if math.hypot(*cur) >= v_f:
             log.warning("--current: %.3f m/s is at least the vehicle's drift speed V_f = %.3f m/s at a0=%g, da=%g; "
                         "it cannot make headway against it", math.hypot(*cur), v_f, a0, da)
+    to_mcap = str(output).lower().endswith(".mcap")
+    sensors = None
+    if to_mcap:
+        from sim.sensors import SensorConfig
+
+        for opt, value in (("--gps-rate", gps_rate), ("--compass-rate", compass_rate), ("--command-rate", command_rate)):
+            if not value > 0:
+                raise BadInputError(f"{opt}: must be a positive rate in Hz, got {value}")
+        for opt, value in (("--gps-noise", gps_noise), ("--compass-noise", compass_noise), ("--gps-dropouts", gps_dropouts)):
+            if not value >= 0:
+                raise BadInputError(f"{opt}: must be >= 0, got {value}")
+        if dvl_rate is not None and not dvl_rate > 0:
+            raise BadInputError(f"--dvl-rate: must be a positive rate in Hz, got {dvl_rate}")
+        sensors = SensorConfig(gps_rate=gps_rate, gps_noise_m=gps_noise, gps_dropout_rate_per_min=gps_dropouts,
+                               compass_rate=compass_rate, compass_noise_rad=math.radians(compass_noise),
+                               dvl_rate=dvl_rate, command_rate=command_rate)
+        output_rate = max(output_rate, 20.0, 2 * gps_rate, 2 * compass_rate, 2 * command_rate)
+    lat0, lon0 = _floats(origin, 2, "--origin", "LAT,LON in degrees")
+    if not (abs(lat0) <= 90 and abs(lon0) <= 180):
+        raise BadInputError(f"--origin: {origin!r} is not a latitude,longitude in degrees")
     traj = run(params, the_law, start=(sn, se, math.radians(spsi)), duration=duration, current=cur,
                controller_rate=rate, output_rate=output_rate)
     traj.attrs["scenario"]["seed"] = seed
@@ -142,7 +173,7 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
     traj.attrs["scenario"]["fault_at"] = fault_at
     from .simulate_out import write_simulation
 
-    path = write_simulation(traj, output)
+    path = write_simulation(traj, output, sensors=sensors, seed=seed, origin=(lat0, lon0), vehicle=vehicle_name)
     ev = traj.attrs["switch_events"]
     msg = f"wrote {path}: {len(traj)} rows over {duration:g} s, {traj.attrs['switches']} switches"
     if ev["t"]:
@@ -153,6 +184,84 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
         total = sum(b - a for a, b in traj.attrs["sliding_intervals"])
         msg += f"; sliding (Zeno) switching in {len(traj.attrs['sliding_intervals'])} interval(s), {total:.1f} s in all"
     click.echo(msg)
+
+
+def log_options(f):
+    """The ingest overrides shared by every command that reads a log."""
+    opts = [
+        click.option("--topic", "topics", multiple=True, metavar="ROLE=TOPIC",
+                     help="Topic for a role: position, heading, velocity, yaw_rate, gps, port, starboard, thrusters."),
+        click.option("--column", "columns", multiple=True, metavar="ROLE=COLUMN",
+                     help="CSV column for a role: t, x, y, lat, lon, northing, easting, psi, u, v, r, a_p, a_s."),
+        click.option("--heading-units", type=click.Choice(["auto", "deg", "rad"]), default="auto", show_default=True),
+        click.option("--time-units", type=click.Choice(["auto", "s", "ms", "us", "ns"]), default="auto", show_default=True),
+        click.option("--origin", "origin", default=None, metavar="LAT,LON", help="Geodetic origin of the NED frame."),
+        click.option("--utm-zone", default=None, metavar="ZONE", help="UTM zone of absolute UTM positions, e.g. 29N."),
+        click.option("--max-gap", type=float, default=2.0, show_default=True, help="Longest gap [s] bridged by interpolation."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap):
+    from .logs import Overrides
+    from .logs.base import parse_role_map
+    from .logs.csvlog import COLUMN_ROLES
+    from .logs.geo import parse_latlon, parse_zone
+
+    try:
+        org = parse_latlon(origin, "--origin") if origin else None
+        if utm_zone:
+            parse_zone(utm_zone)
+    except ValueError as exc:
+        raise BadInputError(str(exc).replace("UTM zone", "--utm-zone: UTM zone")) from None
+    if not max_gap > 0:
+        raise BadInputError(f"--max-gap: must be positive, got {max_gap}")
+    return Overrides(topics=parse_role_map(topics, "--topic"), columns=parse_role_map(columns, "--column", COLUMN_ROLES),
+                     heading_units=heading_units, time_units=time_units, origin=org, utm_zone=utm_zone,
+                     max_gap_s=max_gap)
+
+
+@cli.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
+@log_options
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def info(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, as_json):
+    """Streams, rates, time span, gaps, detected roles and recovery status of a log."""
+    from .info import render, summarise
+    from .logs import open_log
+
+    ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
+    res = open_log(list(log_paths), ov)
+    data = summarise(res, [Path(p) for p in log_paths], max_gap)
+    click.echo(json.dumps(data, indent=2) if as_json else render(data))
+
+
+@cli.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
+@log_options
+@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="OUT.parquet or OUT.csv")
+def ingest(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, output):
+    """Write a log's canonical table (t x y psi u v r a_p a_s lat lon; SI, NED)."""
+    from .info import write_table
+    from .io_util import atomic_path
+    from .logs import open_log
+
+    out = Path(output)
+    suffix = out.suffix.lower()
+    if suffix not in (".parquet", ".csv"):
+        raise BadInputError(f"-o {out}: unknown output format {suffix or '(none)'}; use .parquet or .csv")
+    if not out.parent.exists():
+        raise BadInputError(f"-o {out}: folder {out.parent} does not exist")
+    ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
+    res = open_log(list(log_paths), ov)
+    df = res.table
+    with atomic_path(out) as tmp:
+        write_table(df, tmp, suffix)
+    if res.recovery.damaged:
+        log.warning("damaged log: %s", df.attrs.get("recovery"))
+    click.echo(f"wrote {out}: {len(df)} rows over {df.t.iloc[-1]:.1f} s, columns {' '.join(df.columns)}")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,6 +1,12 @@
-"""Writing a simulated run as a log file; the format follows the output file's extension."""
+"""Writing a simulated run as a log: the format follows the output file's extension.
+
+.csv holds the noiseless canonical table; .mcap is what the vehicle would have logged: the
+sensor models of `sim.sensors` written as a ROS 2 mission log with the scenario as metadata.
+"""
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 
 import pandas as pd
@@ -9,16 +15,32 @@ from .errors import BadInputError
 from .io_util import atomic_path
 
 CANONICAL_SIM_COLUMNS = ["t", "x", "y", "psi", "u", "v", "r", "a_p", "a_s"]
+DEFAULT_START_UTC_NS = 1_780_308_000_000_000_000  # 2026-06-01T10:00:00Z
 
 
-def write_simulation(traj: pd.DataFrame, output: str | Path) -> Path:
-    """Write `traj` to `output` atomically; .csv holds the canonical columns (SI, NED, radians)."""
+def write_simulation(traj: pd.DataFrame, output: str | Path, *, sensors=None, seed: int = 0,
+                     origin: tuple[float, float] = (38.70, -9.20), vehicle: str = "medusa",
+                     start_utc_ns: int = DEFAULT_START_UTC_NS) -> Path:
+    """Write `traj` to `output` atomically (.csv truth, or .mcap sensor log)."""
     path = Path(output)
     suffix = path.suffix.lower()
-    if suffix != ".csv":
-        raise BadInputError(f"-o {path}: unknown output format {suffix or '(none)'}; use .csv")
+    if suffix not in (".csv", ".mcap"):
+        raise BadInputError(f"-o {path}: unknown output format {suffix or '(none)'}; use .csv or .mcap")
     if not path.parent.exists():
         raise BadInputError(f"-o {path}: folder {path.parent} does not exist")
     with atomic_path(path) as tmp:
-        traj[CANONICAL_SIM_COLUMNS].to_csv(tmp, index=False, float_format="%.9g")
+        if suffix == ".csv":
+            traj[CANONICAL_SIM_COLUMNS].to_csv(tmp, index=False, float_format="%.9g")
+        else:
+            from sim.sensors import SensorConfig, sense
+
+            from .logs.writer import write_mission_mcap
+
+            cfg = sensors or SensorConfig()
+            sensed = sense(traj, cfg, seed=seed)
+            scenario = dict(traj.attrs.get("scenario", {}))
+            scenario.update({"seed": seed, "vehicle": vehicle, "origin": list(origin), "start_utc_ns": start_utc_ns,
+                             "sensors": {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                         for k, v in dataclasses.asdict(cfg).items()}})
+            write_mission_mcap(tmp, sensed, start_utc_ns, vehicle, origin, scenario, cfg.gps_noise_m)
     return path

@@ -1,0 +1,93 @@
+"""Log ingest and writing: one reader per format behind `read_log`, all returning the
+canonical table (see `table`), plus the mission log writer and damaged-log recovery.
+
+The only place that knows file formats. Conversions to SI/NED happen here, once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+
+from ..errors import AuvReplayError, BadInputError
+from .base import Overrides, TopicInfo, parse_role_map
+from .table import CANONICAL_COLUMNS, Recovery
+
+FORMATS = {".mcap": "mcap", ".bag": "ros1", ".csv": "csv", ".txt": "csv", ".tsv": "csv"}
+
+
+@dataclass
+class LogResult:
+    table: pd.DataFrame
+    topics: list[TopicInfo]
+    recovery: Recovery
+    fmt: str
+
+
+def detect_format(paths: list[Path]) -> str:
+    p = paths[0]
+    if p.is_dir():
+        if any(p.glob("*.bag")):
+            return "ros1"
+        if any(p.glob("*.mcap")):
+            raise BadInputError(f"{p}: a ROS 2 bag folder; pass its .mcap file")
+        raise BadInputError(f"{p}: folder holds no .bag or .mcap file")
+    fmt = FORMATS.get(p.suffix.lower())
+    if fmt:
+        return fmt
+    try:
+        with open(p, "rb") as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise BadInputError(f"{p}: cannot read ({exc.strerror})") from None
+    if head.startswith(b"\x89MCAP0"):
+        return "mcap"
+    if head.startswith(b"#ROSBAG"):
+        return "ros1"
+    raise BadInputError(f"{p}: unknown log format {p.suffix or '(no extension)'}; readable are .mcap, .bag, .csv")
+
+
+def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> LogResult:
+    """Read a log (a file, a split set of bags, or a folder) into the canonical table."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    paths = [Path(p) for p in paths]
+    overrides = overrides or Overrides()
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise BadInputError(f"{', '.join(missing)}: no such file")
+    fmt = detect_format(paths)
+    if fmt != "ros1" and len(paths) > 1:
+        raise BadInputError(f"{paths[1]}: only ROS 1 bags come as split sets; pass one {fmt} file")
+    try:
+        if fmt == "mcap":
+            from .mcaplog import read_mcap
+
+            table, topics, rec = read_mcap(paths[0], overrides)
+        elif fmt == "ros1":
+            from .ros1 import read_ros1
+
+            table, topics, rec = read_ros1(paths, overrides)
+        else:
+            from .csvlog import read_csv
+
+            table, topics, rec = read_csv(paths[0], overrides)
+    except AuvReplayError:
+        raise
+    except MemoryError:
+        raise BadInputError(f"{paths[0]}: too large or damaged to read into memory") from None
+    except Exception as exc:  # any failure of a third-party parser on damaged input
+        raise BadInputError(f"{paths[0]}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from None
+    if len(table) == 0:
+        raise BadInputError(f"{paths[0]}: no usable navigation samples")
+    return LogResult(table, topics, rec, fmt)
+
+
+def read_log(paths, **overrides) -> pd.DataFrame:
+    """The canonical table of a log; keyword overrides as in `Overrides`."""
+    return open_log(paths, Overrides(**overrides)).table
+
+
+__all__ = ["read_log", "open_log", "Overrides", "LogResult", "TopicInfo", "CANONICAL_COLUMNS", "parse_role_map",
+           "detect_format"]

@@ -1,0 +1,283 @@
+"""What every reader shares: topic listing, choosing which topic feeds each role, and turning
+the decoded streams into the canonical table (geodesy, units, cleaning, merge, attrs)."""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import BadInputError
+from . import geo
+from .adapters import ADAPTERS, PORT_RE, STARBOARD_RE, Float64Adapter
+from .table import DEFAULT_MAX_GAP_S, Recovery, Stream, clean_times, detect_heading_units, merge, sha256
+
+log = logging.getLogger("auv_replay")
+
+ROLES = ("position", "heading", "velocity", "yaw_rate", "gps", "port", "starboard", "thrusters")
+ROLE_QUANTITIES = {
+    "position": ("x", "y"), "heading": ("psi",), "velocity": ("u", "v"), "yaw_rate": ("r",),
+    "gps": ("lat", "lon"), "port": ("a_p",), "starboard": ("a_s",), "thrusters": ("a_p", "a_s"),
+}
+_KIND_PRIORITY = {
+    "position": ("nav", "pose", "gps"), "heading": ("nav", "pose", "compass", "imu"), "velocity": ("nav", "dvl"),
+    "yaw_rate": ("nav", "imu", "compass"), "gps": ("gps", "nav"), "port": ("command",), "starboard": ("command",),
+    "thrusters": ("command",),
+}
+
+
+@dataclass
+class Overrides:
+    """User overrides from the CLI; roles map to topics (logs) or columns (CSV)."""
+
+    topics: dict[str, str] = field(default_factory=dict)
+    columns: dict[str, str] = field(default_factory=dict)
+    heading_units: str = "auto"
+    time_units: str = "auto"
+    origin: tuple[float, float] | None = None
+    utm_zone: str | None = None
+    max_gap_s: float = DEFAULT_MAX_GAP_S
+
+
+@dataclass
+class TopicInfo:
+    name: str
+    type: str
+    count: int
+    first_ns: int | None = None
+    last_ns: int | None = None
+    roles: list[str] = field(default_factory=list)
+
+    @property
+    def rate_hz(self) -> float | None:
+        if self.count < 2 or self.first_ns is None or self.last_ns is None or self.last_ns <= self.first_ns:
+            return None
+        return (self.count - 1) / ((self.last_ns - self.first_ns) / 1e9)
+
+
+def parse_role_map(items: tuple[str, ...] | list[str], option: str, allowed=ROLES) -> dict[str, str]:
+    out = {}
+    for item in items or ():
+        role, sep, target = str(item).partition("=")
+        role = role.strip().lower()
+        if not sep or not target.strip():
+            raise BadInputError(f"{option}: expected ROLE=NAME, got {item!r}")
+        if role not in allowed:
+            raise BadInputError(f"{option}: unknown role {role!r}; roles are {', '.join(allowed)}")
+        out[role] = target.strip()
+    return out
+
+
+def adapter_provides(type_name: str, topic: str, role: str) -> bool:
+    ad = ADAPTERS.get(type_name)
+    if ad is None:
+        return False
+    if role == "position":
+        p = set(ad.provides)
+        return {"x", "y"} <= p or {"lat", "lon"} <= p or {"utm_n", "utm_e"} <= p
+    if isinstance(ad, Float64Adapter):
+        if role == "port":
+            return bool(PORT_RE.search(topic))
+        if role == "starboard":
+            return bool(STARBOARD_RE.search(topic)) and not PORT_RE.search(topic)
+        return False
+    if role == "thrusters":
+        return ad.provides == ("a_p", "a_s")
+    if role in ("port", "starboard"):
+        return False
+    return set(ROLE_QUANTITIES[role]) <= set(ad.provides)
+
+
+def plan_roles(topics: list[TopicInfo], overrides: Overrides, path_label: str) -> tuple[dict[str, str], list[str]]:
+    """Choose the topic for each role; returns (role -> topic, warnings)."""
+    by_name = {t.name: t for t in topics}
+    plan: dict[str, str] = {}
+    warnings: list[str] = []
+    for role, topic in overrides.topics.items():
+        if topic not in by_name:
+            raise BadInputError(f"{path_label}: --topic {role}={topic}: no such topic; topics are "
+                                f"{', '.join(sorted(by_name)) or '(none)'}")
+        if not adapter_provides(by_name[topic].type, topic, role) and not (
+                role in ("port", "starboard") and isinstance(ADAPTERS.get(by_name[topic].type), Float64Adapter)):
+            raise BadInputError(f"{path_label}: --topic {role}={topic}: a {by_name[topic].type} cannot give the "
+                                f"{role}; readable types are {', '.join(sorted({n for n in ADAPTERS if '/msg/' in n or '.' in n}))}")
+        plan[role] = topic
+    for role in ROLES:
+        if role in plan:
+            continue
+        cands = [t for t in topics if t.count > 0 and adapter_provides(t.type, t.name, role)]
+        if not cands:
+            continue
+        prio = _KIND_PRIORITY[role]
+        rank = lambda t: (prio.index(ADAPTERS[t.type].kind) if ADAPTERS[t.type].kind in prio else len(prio), -t.count)  # noqa: E731
+        cands.sort(key=rank)
+        best = cands[0]
+        same = [t.name for t in cands[1:] if rank(t)[0] == rank(best)[0]]
+        if same:
+            warnings.append(f"several topics can give the {role}: using {best.name} ({best.count} messages), not "
+                            f"{', '.join(same)}; choose with --topic {role}=TOPIC")
+        plan[role] = best.name
+    if "thrusters" in plan and ("port" in overrides.topics or "starboard" in overrides.topics):
+        del plan["thrusters"]
+    elif "thrusters" in plan:
+        plan.pop("port", None)
+        plan.pop("starboard", None)
+    for t in topics:
+        t.roles = [r for r, name in plan.items() if name == t.name]
+    return plan, warnings
+
+
+def _pick(streams_by_topic: dict[str, Stream], plan: dict[str, str], role: str) -> Stream | None:
+    topic = plan.get(role)
+    return streams_by_topic.get(topic) if topic else None
+
+
+def assemble(
+    paths: list[Path],
+    fmt: str,
+    streams_by_topic: dict[str, Stream],
+    plan: dict[str, str],
+    overrides: Overrides,
+    *,
+    metadata: dict | None = None,
+    vehicle: str | None = None,
+    recovery: Recovery | None = None,
+    warnings: list[str] | None = None,
+    heading_units_default: dict[str, str] | None = None,
+    label: str = "",
+    seen: str = "",
+) -> pd.DataFrame:
+    """Canonical table from decoded streams; `plan` says which stream feeds which role."""
+    warnings = list(warnings or [])
+    label = label or str(paths[0])
+    feeds: dict[str, Stream] = {}
+    sources: dict[str, str] = {}
+
+    def feed(col: str, st: Stream, values: np.ndarray, role: str) -> None:
+        if not np.any(np.isfinite(values)):
+            return  # the message carries the field but the vehicle did not measure it
+        feeds[col] = Stream(st.source, st.kind, st.t_ns, {col: values})
+        sources[col] = st.source
+        sources.setdefault(f"role:{role}", st.source)
+
+    origin = overrides.origin
+    utm_zone = overrides.utm_zone
+    pos = _pick(streams_by_topic, plan, "position")
+    gps = _pick(streams_by_topic, plan, "gps")
+    latlon_st = gps if gps is not None and "lat" in gps.data else (pos if pos is not None and "lat" in pos.data else None)
+    if latlon_st is not None and origin is None:
+        origin = geo.first_fix(latlon_st.data["lat"], latlon_st.data["lon"])
+    if pos is not None:
+        d = pos.data
+        if "x" in d:
+            feed("x", pos, d["x"], "position")
+            feed("y", pos, d["y"], "position")
+            # A local navigation frame: its geodetic origin is what the log says, if anything.
+            md_origin = (metadata or {}).get("origin")
+            origin = tuple(md_origin) if isinstance(md_origin, (list, tuple)) and len(md_origin) == 2 else overrides.origin
+        elif "lat" in d and np.any(np.isfinite(d["lat"]) & (d["lat"] != 0)) and origin is not None:
+            n, e = geo.ned_from_geodetic(d["lat"], d["lon"], origin)
+            feed("x", pos, n, "position")
+            feed("y", pos, e, "position")
+        elif "utm_n" in d:
+            zone = utm_zone or getattr(pos, "utm_zone", None) or (geo.utm_zone_of(*origin) if origin else None)
+            if zone:
+                try:
+                    lat, lon = geo.geodetic_from_utm(d["utm_n"], d["utm_e"], zone)
+                except ValueError as exc:
+                    raise BadInputError(f"{label}: {exc}; pass --utm-zone like 29N") from None
+                if origin is None:
+                    origin = geo.first_fix(lat, lon)
+                n, e = geo.ned_from_geodetic(lat, lon, origin)
+                if latlon_st is None:
+                    feeds["lat"] = Stream(pos.source, pos.kind, pos.t_ns, {"lat": lat})
+                    feeds["lon"] = Stream(pos.source, pos.kind, pos.t_ns, {"lon": lon})
+            else:
+                ok = np.isfinite(d["utm_n"]) & np.isfinite(d["utm_e"])
+                i0 = int(np.argmax(ok))
+                n, e = d["utm_n"] - d["utm_n"][i0], d["utm_e"] - d["utm_e"][i0]
+                warnings.append(f"{pos.source}: absolute UTM positions without a zone; used them relative to the first "
+                                "fix, so grid convergence (up to a few degrees of heading) is uncorrected; pass "
+                                "--utm-zone ZONE or --origin LAT,LON")
+            feed("x", pos, n, "position")
+            feed("y", pos, e, "position")
+    if latlon_st is not None and "lat" not in feeds:
+        feed("lat", latlon_st, latlon_st.data["lat"], "gps")
+        feed("lon", latlon_st, latlon_st.data["lon"], "gps")
+    head = _pick(streams_by_topic, plan, "heading")
+    units_used = None
+    if head is not None:
+        # Scalar headings (MEDUSA, FAROL, CSV) may be degrees or radians whatever the message
+        # comment says: detect from the values unless forced. Quaternions are radians.
+        documented = (heading_units_default or {}).get(head.source)
+        psi = head.data["psi"]
+        units_used = "rad"
+        if documented is not None:
+            try:
+                units_used = detect_heading_units(psi, overrides.heading_units, head.source,
+                                                  hint=documented if documented in ("deg", "rad") else None)
+            except ValueError as exc:
+                raise BadInputError(f"{label}: {exc}") from None
+            if overrides.heading_units == "auto" and documented in ("deg", "rad") and units_used != documented:
+                warnings.append(f"{head.source}: heading read as {units_used} from its values, although this "
+                                f"message type is documented in {documented}; force with --heading-units")
+            if units_used == "deg":
+                psi = np.radians(psi)
+        feed("psi", head, psi, "heading")
+    vel = _pick(streams_by_topic, plan, "velocity")
+    if vel is not None and "u" in vel.data:
+        feed("u", vel, vel.data["u"], "velocity")
+        feed("v", vel, vel.data["v"], "velocity")
+    yr = _pick(streams_by_topic, plan, "yaw_rate")
+    if yr is not None and "r" in yr.data:
+        r = yr.data["r"]
+        if yr is head and units_used == "deg":
+            r = np.radians(r)
+        feed("r", yr, r, "yaw_rate")
+    thr = _pick(streams_by_topic, plan, "thrusters")
+    if thr is not None:
+        feed("a_p", thr, thr.data["a_p"], "thrusters")
+        feed("a_s", thr, thr.data["a_s"], "thrusters")
+    for role, col in (("port", "a_p"), ("starboard", "a_s")):
+        st = _pick(streams_by_topic, plan, role)
+        if st is not None:
+            feed(col, st, st.data.get(col, next(iter(st.data.values()))), role)
+    if "x" not in feeds and "psi" not in feeds:
+        raise BadInputError(f"{label}: no navigation data (position or heading) found; {seen or 'nothing readable'}; "
+                            "map one with --topic position=TOPIC")
+    cleaned: dict[str, Stream] = {}
+    for col, st in feeds.items():
+        t, data, reordered, empty = clean_times(st.t_ns, st.data)
+        if reordered:
+            warnings.append(f"{st.source}: {reordered} out-of-order or duplicate timestamps sorted and dropped")
+        if empty and col not in ("a_p", "a_s"):
+            warnings.append(f"{st.source}: {empty} sample(s) without a value dropped ({col})")
+        if t.size:
+            cleaned[col] = Stream(st.source, st.kind, t, data)
+    for k in ("x", "y"):
+        if k in feeds and k not in cleaned:
+            raise BadInputError(f"{label}: the position stream {feeds[k].source} holds no valid sample")
+    for a, b in (("x", "y"), ("lat", "lon"), ("u", "v")):
+        if (a in cleaned) != (b in cleaned):
+            cleaned.pop(a, None)
+            cleaned.pop(b, None)
+    df, start_ns = merge(cleaned, overrides.max_gap_s)
+    for w in warnings:
+        log.warning("%s", w)
+    df.attrs.update({
+        "format": fmt,
+        "sources": [{"path": str(p), "sha256": sha256(p)} for p in paths],
+        "start_utc_ns": int(start_ns),
+        "origin": {"lat": origin[0], "lon": origin[1]} if origin else None,
+        "roles": {col: src for col, src in sources.items() if not col.startswith("role:")},
+        "topics": {r: t for r, t in plan.items()},
+        "vehicle": vehicle,
+        "metadata": metadata or {},
+        "recovery": recovery.summary(float(df.t.iloc[-1]) if len(df) else None) if recovery and recovery.damaged else None,
+        "warnings": warnings,
+        "heading_units": units_used,
+    })
+    return df

@@ -1,0 +1,242 @@
+"""CSV logs: columns recognised by common names (case-insensitive, units in brackets or
+suffixes understood), any time unit or ISO-8601, heading in degrees or radians, position as
+NED metres, lat/lon or absolute UTM. The README lists the names."""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import BadInputError
+from .base import Overrides, TopicInfo, assemble
+from .table import Recovery, Stream
+
+ALIASES: dict[str, tuple[str, ...]] = {
+    "t": ("t", "time", "timestamp", "stamp", "time_s", "times", "sec", "secs", "seconds", "epoch", "utc", "datetime",
+          "date_time", "time_utc", "timeus", "time_us", "time_ms", "time_ns", "%time", "field.header.stamp", "t_s"),
+    "x": ("x", "n", "north", "pos_n", "north_m", "x_m", "position_north", "position.north", "p_n"),
+    "y": ("y", "e", "east", "pos_e", "east_m", "y_m", "position_east", "position.east", "p_e"),
+    "northing": ("northing", "utm_n", "utm_northing", "utm_north"),
+    "easting": ("easting", "utm_e", "utm_easting", "utm_east"),
+    "lat": ("lat", "latitude", "gps_lat", "lat_deg", "gps.lat"),
+    "lon": ("lon", "lng", "long", "longitude", "gps_lon", "lon_deg", "gps.lon", "gps_lng"),
+    "psi": ("psi", "yaw", "heading", "hdg", "compass", "yaw_deg", "heading_deg", "psi_deg", "yaw_rad", "heading_rad",
+            "psi_rad", "orientation.z", "true_heading"),
+    "u": ("u", "surge", "surge_speed", "vel_u", "u_mps", "body_velocity.x"),
+    "v": ("v", "sway", "sway_speed", "vel_v", "v_mps", "body_velocity.y"),
+    "r": ("r", "yaw_rate", "yawrate", "psi_dot", "r_rad_s", "gyro_z", "orientation_rate.z"),
+    "a_p": ("a_p", "port", "thruster_port", "port_cmd", "cmd_port", "a_port", "left", "port_thruster", "thr_port"),
+    "a_s": ("a_s", "starboard", "stbd", "thruster_starboard", "starboard_cmd", "cmd_starboard", "a_stbd", "right",
+            "starboard_thruster", "thr_starboard", "thr_stbd"),
+}
+COLUMN_ROLES = tuple(ALIASES)
+TIME_UNITS = {"s": 1_000_000_000, "ms": 1_000_000, "us": 1_000, "ns": 1}
+
+
+def _normalise(name: str) -> tuple[str, str | None]:
+    """'Heading [deg]' -> ('heading', 'deg'); 'time_ms' keeps its suffix, the unit is noted."""
+    raw = str(name).strip().strip('"').lower()
+    unit = None
+    m = re.search(r"[\[(]\s*([^\])]+?)\s*[\])]\s*$", raw)
+    if m:
+        unit = m.group(1).replace("°", "deg").replace("degrees", "deg").replace("µs", "us")
+        raw = raw[:m.start()].strip()
+    raw = re.sub(r"\s+", "_", raw)
+    return raw, unit
+
+
+def _unit_hint(name: str, unit: str | None) -> str | None:
+    text = f"{name} {unit or ''}"
+    if re.search(r"(deg|degree)", text):
+        return "deg"
+    if re.search(r"rad", text):
+        return "rad"
+    return None
+
+
+def match_columns(columns: list[str], overrides: dict[str, str], label: str) -> tuple[dict[str, str], dict[str, str | None]]:
+    """role -> column name, and the unit noted for each role's column."""
+    found: dict[str, str] = {}
+    units: dict[str, str | None] = {}
+    norm = {c: _normalise(c) for c in columns}
+    for role, col in overrides.items():
+        if role not in COLUMN_ROLES:
+            raise BadInputError(f"{label}: --column {role}={col}: unknown role; roles are {', '.join(COLUMN_ROLES)}")
+        if col not in columns:
+            raise BadInputError(f"{label}: --column {role}={col}: no such column; columns are {', '.join(columns)}")
+        found[role] = col
+        units[role] = norm[col][1]
+    taken = set(found.values())
+    for role, names in ALIASES.items():
+        if role in found:
+            continue
+        for alias in names:
+            hits = [c for c in columns if c not in taken and (norm[c][0] == alias or norm[c][0].replace(" ", "_") == alias)]
+            if hits:
+                found[role] = hits[0]
+                units[role] = norm[hits[0]][1]
+                taken.add(hits[0])
+                break
+    return found, units
+
+
+def _read_frame(path: Path, label: str) -> pd.DataFrame:
+    try:
+        with open(path, "r", newline="", errors="replace") as f:
+            head = f.read(65536)
+    except OSError as exc:
+        raise BadInputError(f"{label}: cannot read ({exc.strerror})") from None
+    if not head.strip():
+        raise BadInputError(f"{label}: the file is empty")
+    try:
+        dialect = csv.Sniffer().sniff(head.split("\n", 1)[0] + "\n", delimiters=",;\t ")
+        sep = dialect.delimiter
+    except csv.Error:
+        sep = ","
+    try:
+        df = pd.read_csv(path, sep=sep, comment=None, skipinitialspace=True, on_bad_lines="skip",
+                         encoding_errors="replace", low_memory=False)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
+        raise BadInputError(f"{label}: not a readable CSV ({str(exc).splitlines()[0]})") from None
+    df.columns = [str(c) for c in df.columns]
+    return df
+
+
+def _numeric(s: pd.Series) -> np.ndarray:
+    return pd.to_numeric(s, errors="coerce").to_numpy(dtype=float)
+
+
+def parse_time(col: pd.Series, name: str, unit_note: str | None, units: str, label: str) -> tuple[np.ndarray, bool, str]:
+    """Integer ns and whether they are absolute (UTC)."""
+    values = _numeric(col)
+    numeric_share = np.isfinite(values).mean() if values.size else 0.0
+    if numeric_share < 0.5:
+        try:
+            ts = pd.to_datetime(col, utc=True, errors="coerce", format="ISO8601")
+        except (ValueError, TypeError):
+            ts = pd.to_datetime(col, utc=True, errors="coerce")
+        ns = ts.to_numpy(dtype="datetime64[ns]").astype("int64").astype(float)
+        ns[ts.isna().to_numpy()] = np.nan
+        if np.isfinite(ns).mean() < 0.5:
+            raise BadInputError(f"{label}: time column {name!r} is neither numbers nor ISO-8601 times; "
+                                "name the right one with --column t=COLUMN")
+        return ns, True, "iso8601"
+    finite = values[np.isfinite(values)]
+    if units == "auto":
+        text = f"{name} {unit_note or ''}".lower()
+        m = re.search(r"(?:^|[_\s.\[(])(ns|us|ms|s)\b", text)
+        if "timeus" in text or "time_us" in text:
+            units = "us"
+        elif m:
+            units = m.group(1)
+        else:
+            mag = float(np.median(np.abs(finite))) if finite.size else 0.0
+            units = "ns" if mag > 1e17 else "us" if mag > 1e14 else "ms" if mag > 1e11 else "s"
+    mag_s = float(np.median(np.abs(finite))) * TIME_UNITS[units] / 1e9 if finite.size else 0.0
+    absolute = mag_s > 3e8  # later than 1979: epoch time
+    return values * TIME_UNITS[units], absolute, units
+
+
+def read_csv(path: Path, overrides: Overrides):
+    label = str(path)
+    df = _read_frame(path, label)
+    cols, units = match_columns(list(df.columns), overrides.columns, label)
+    found_list = ", ".join(df.columns[:30]) + ("…" if len(df.columns) > 30 else "")
+    if "t" not in cols:
+        raise BadInputError(f"{label}: no time column recognised among: {found_list}; name it with --column t=COLUMN")
+    has_pos = ("x" in cols and "y" in cols) or ("lat" in cols and "lon" in cols) or ("northing" in cols and "easting" in cols)
+    if not has_pos:
+        raise BadInputError(f"{label}: no position columns (x/y, lat/lon or northing/easting) recognised among: "
+                            f"{found_list}; name them with --column x=COLUMN --column y=COLUMN")
+    t_ns, absolute, t_units = parse_time(df[cols["t"]], cols["t"], units.get("t"), overrides.time_units, label)
+    warnings: list[str] = []
+    ok_t = np.isfinite(t_ns)
+    if not np.all(ok_t):
+        warnings.append(f"{label}: {int(np.count_nonzero(~ok_t))} row(s) with no readable time dropped")
+    frame = {role: _numeric(df[c])[ok_t] for role, c in cols.items() if role != "t"}
+    t_ns = t_ns[ok_t].astype(np.int64)
+    for role, c in cols.items():
+        if role == "t":
+            continue
+        raw = df[c][ok_t]
+        bad = int(np.count_nonzero(~np.isfinite(frame[role]) & raw.notna().to_numpy()))
+        if bad:
+            warnings.append(f"{label}: column {c!r}: {bad} non-numeric value(s) read as missing")
+    streams: dict[str, Stream] = {}
+    plan: dict[str, str] = {}
+    src = lambda *roles: "+".join(cols[r] for r in roles)  # noqa: E731
+
+    def add(role: str, kind: str, keys: tuple[str, ...], data: dict[str, np.ndarray]) -> None:
+        name = src(*keys)
+        streams[name] = Stream(name, kind, t_ns, data)
+        plan[role] = name
+
+    if "x" in cols and "y" in cols:
+        from .geo import looks_like_utm
+
+        if looks_like_utm(frame["x"], frame["y"]) and "northing" not in cols:
+            add("position", "nav", ("x", "y"), {"utm_n": frame["x"], "utm_e": frame["y"]})
+        else:
+            add("position", "nav", ("x", "y"), {"x": frame["x"], "y": frame["y"]})
+    elif "northing" in cols and "easting" in cols:
+        add("position", "nav", ("northing", "easting"), {"utm_n": frame["northing"], "utm_e": frame["easting"]})
+    if "lat" in cols and "lon" in cols:
+        add("gps", "gps", ("lat", "lon"), {"lat": frame["lat"], "lon": frame["lon"]})
+        if "position" not in plan:
+            plan["position"] = plan["gps"]
+    heading_units_default = {}
+    if "psi" in cols:
+        add("heading", "compass", ("psi",), {"psi": frame["psi"]})
+        hint = _unit_hint(*_normalise(cols["psi"])) or ("rad" if _normalise(cols["psi"])[0] == "psi" else None)
+        heading_units_default[cols["psi"]] = hint or "auto"
+    if "u" in cols and "v" in cols:
+        add("velocity", "dvl", ("u", "v"), {"u": frame["u"], "v": frame["v"]})
+    if "r" in cols:
+        r = frame["r"]
+        if _unit_hint(*_normalise(cols["r"])) == "deg":
+            r = np.radians(r)
+        add("yaw_rate", "compass", ("r",), {"r": r})
+    if "a_p" in cols:
+        add("port", "command", ("a_p",), {"a_p": frame["a_p"]})
+    if "a_s" in cols:
+        add("starboard", "command", ("a_s",), {"a_s": frame["a_s"]})
+    topics = [TopicInfo(c, f"csv column ({role})", int(np.count_nonzero(np.isfinite(frame[role]))) if role in frame
+                        else int(t_ns.size), int(t_ns.min()) if t_ns.size else None, int(t_ns.max()) if t_ns.size else None,
+                        [role]) for role, c in cols.items()]
+    if t_ns.size == 0:
+        raise BadInputError(f"{label}: no row with a readable time")
+    out = assemble([path], "csv", streams, plan, overrides, warnings=warnings, label=label,
+                   heading_units_default=heading_units_default, seen=f"columns: {found_list}")
+    out.attrs["time_units"] = t_units
+    if not absolute:
+        out.attrs["start_utc_ns"] = None
+    return out, topics, Recovery()
+
+
+def write_field_csv(path: Path, sensed: dict, start_utc_ns: int, origin: tuple[float, float]) -> None:
+    """A CSV as a field logger writes it: ISO-8601 UTC time, lat/lon from GPS, heading in degrees
+    [0, 360) from the compass and the thruster commands, each on its own clock (blank elsewhere)."""
+    import pymap3d
+
+    g, c, k = sensed["gps"], sensed["compass"], sensed["commands"]
+    lat, lon, _ = pymap3d.ned2geodetic(g.x.to_numpy(), g.y.to_numpy(), np.zeros(len(g)), origin[0], origin[1], 0.0)
+    parts = [
+        pd.DataFrame({"t": g.t, "lat": np.round(lat, 8), "lon": np.round(lon, 8)}),
+        pd.DataFrame({"t": c.t, "heading_deg": np.round(np.degrees(c.psi.to_numpy()) % 360.0, 2)}),
+        pd.DataFrame({"t": k.t, "port": k.a_p, "starboard": k.a_s}),
+    ]
+    table = pd.concat(parts, ignore_index=True).sort_values("t", kind="stable")
+    stamps = pd.to_datetime(start_utc_ns + np.round(table.t.to_numpy() * 1e9).astype(np.int64), utc=True)
+    table.insert(0, "time", stamps.strftime("%Y-%m-%dT%H:%M:%S.%fZ"))
+    table = table.drop(columns="t")
+    buf = io.StringIO()
+    table.to_csv(buf, index=False)
+    path.write_text(buf.getvalue())
+
+
+__all__ = ["read_csv", "write_field_csv", "ALIASES", "COLUMN_ROLES", "math"]

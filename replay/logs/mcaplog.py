@@ -1,0 +1,472 @@
+"""MCAP reader: ROS 2 (cdr), foxglove JSON and protobuf; intact and damaged files alike.
+
+One linear walk over the top-level records, so a missing footer changes nothing; record
+contents are parsed with mcap's own record classes. Chunks are skipped unless their message
+index names a channel that plays a role, their CRC is validated before use, a corrupt chunk is
+dropped and counted, and the partly written last chunk of a truncated file is salvaged with a
+streaming decompressor. The framing walk is ours (mcap's readers stop, or yield nothing, at
+the first damage, and say nothing of where).
+"""
+from __future__ import annotations
+
+import io
+import json
+import mmap
+import struct
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BadInputError
+from . import cdr
+from .adapters import ADAPTERS, Float64Adapter, OdometryAdapter, is_ned_frame, pick_times
+from .base import Overrides, TopicInfo, assemble, plan_roles
+from .table import Recovery, Stream
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
+OP_METADATA, OP_DATA_END = 0x0C, 0x0F
+KNOWN_OPS = set(range(1, 0x10))
+_CHUNK_FIXED = struct.Struct("<QQQI")  # start, end, uncompressed size, crc
+RESYNC_WINDOW = 64 << 20
+
+
+@dataclass
+class ChunkRef:
+    offset: int
+    data_off: int
+    data_len: int
+    uncompressed_size: int
+    crc: int
+    compression: str
+    channels: set[int] | None = None
+    counts: dict[int, int] = field(default_factory=dict)
+    times: dict[int, tuple[int, int]] = field(default_factory=dict)
+    truncated: bool = False
+
+
+@dataclass
+class Scan:
+    schemas: dict[int, object] = field(default_factory=dict)
+    channels: dict[int, object] = field(default_factory=dict)
+    chunks: list[ChunkRef] = field(default_factory=list)
+    loose: list[tuple[int, int, int, int]] = field(default_factory=list)  # channel, log time, offset, length
+    metadata: dict[str, dict] = field(default_factory=dict)
+    recovery: Recovery = field(default_factory=Recovery)
+    profile: str = ""
+    footer: bool = False
+
+
+def _read(cls, body):
+    from mcap.data_stream import ReadDataStream
+
+    return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
+
+
+def _parse_chunk_header(buf, off: int, end_of_file: int) -> tuple[ChunkRef, int] | None:
+    """Chunk at buf[off] (its opcode); returns the ref and the record end, or None if no chunk."""
+    if off + 9 + _CHUNK_FIXED.size + 4 > end_of_file or buf[off] != OP_CHUNK:
+        return None
+    length = struct.unpack_from("<Q", buf, off + 1)[0]
+    p = off + 9
+    _, _, usize, crc = _CHUNK_FIXED.unpack_from(buf, p)
+    p += _CHUNK_FIXED.size
+    clen = struct.unpack_from("<I", buf, p)[0]
+    if clen > 16 or p + 4 + clen + 8 > end_of_file:
+        return None
+    try:
+        comp = bytes(buf[p + 4:p + 4 + clen]).decode("ascii")
+    except UnicodeDecodeError:
+        return None
+    if comp not in ("", "zstd", "lz4"):
+        return None
+    p += 4 + clen
+    rlen = struct.unpack_from("<Q", buf, p)[0]
+    p += 8
+    if length != _CHUNK_FIXED.size + 4 + clen + 8 + rlen or usize > 1 << 34:
+        return None
+    rec_end = off + 9 + length
+    ref = ChunkRef(off, p, rlen, usize, crc, comp)
+    if rec_end > end_of_file:
+        ref.truncated = True
+        ref.data_len = end_of_file - p
+    return ref, rec_end
+
+
+def _resync(buf, start: int, size: int) -> int | None:
+    """Offset of the next plausible compressed chunk after damage at `start`, if any."""
+    stop = min(size, start + RESYNC_WINDOW)
+    best = None
+    for sig in (b"\x04\x00\x00\x00zstd", b"\x03\x00\x00\x00lz4"):
+        pos = start
+        while True:
+            hit = buf.find(sig, pos, stop)
+            if hit < 0:
+                break
+            cand = hit - 37
+            if cand > start and _parse_chunk_header(buf, cand, size) is not None:
+                best = cand if best is None else min(best, cand)
+                break
+            pos = hit + 1
+    return best
+
+
+def scan(buf, size: int, label: str) -> Scan:
+    """Walk the top-level records: schemas, channels, chunk headers with their message indexes."""
+    from mcap.records import Channel, Metadata, MessageIndex, Schema
+
+    sc = Scan()
+    rec = sc.recovery
+    if size < len(MAGIC) or bytes(buf[:len(MAGIC)]) != MAGIC:
+        raise BadInputError(f"{label}: not an MCAP file (bad magic); convert it or check the path")
+    off = len(MAGIC)
+    last_chunk: ChunkRef | None = None
+    while off < size:
+        if off + 9 > size:
+            rec.damaged = True
+            rec.stopped_at = f"byte {off} of {size} (file ends inside a record header)"
+            break
+        op = buf[off]
+        length = struct.unpack_from("<Q", buf, off + 1)[0]
+        end = off + 9 + length
+        if op not in KNOWN_OPS and op < 0x80 or (end > size and op != OP_CHUNK):
+            if end > size and op in KNOWN_OPS:
+                rec.damaged = True
+                rec.stopped_at = f"byte {off} of {size} (file truncated inside a record)"
+                break
+            nxt = _resync(buf, off + 1, size)
+            rec.damaged = True
+            if nxt is None:
+                rec.stopped_at = f"byte {off} of {size} (damaged record framing)"
+                break
+            rec.details.append(f"skipped {nxt - off} damaged bytes at {off}")
+            off = nxt
+            continue
+        if op == OP_CHUNK:
+            parsed = _parse_chunk_header(buf, off, size)
+            if parsed is None:
+                rec.damaged = True
+                nxt = _resync(buf, off + 1, size)
+                if nxt is None:
+                    rec.stopped_at = f"byte {off} of {size} (damaged chunk header)"
+                    break
+                rec.details.append(f"skipped {nxt - off} damaged bytes at {off}")
+                off = nxt
+                continue
+            ref, _ = parsed
+            sc.chunks.append(ref)
+            last_chunk = ref
+            if ref.truncated:
+                rec.damaged = True
+                rec.stopped_at = f"byte {off} of {size} (file truncated inside the last chunk)"
+                break
+        elif op == OP_MESSAGE_INDEX and last_chunk is not None:
+            try:
+                mi = _read(MessageIndex, buf[off + 9:end])
+                if last_chunk.channels is None:
+                    last_chunk.channels = set()
+                last_chunk.channels.add(mi.channel_id)
+                last_chunk.counts[mi.channel_id] = len(mi.records)
+                if mi.records:
+                    last_chunk.times[mi.channel_id] = (min(r[0] for r in mi.records), max(r[0] for r in mi.records))
+            except Exception:  # a damaged index only costs the chunk-skipping shortcut
+                last_chunk.channels = None
+        elif op == OP_SCHEMA:
+            try:
+                s = _read(Schema, buf[off + 9:end])
+                sc.schemas.setdefault(s.id, s)
+            except Exception:
+                rec.details.append(f"unreadable schema record at byte {off}")
+        elif op == OP_CHANNEL:
+            try:
+                c = _read(Channel, buf[off + 9:end])
+                sc.channels.setdefault(c.id, c)
+            except Exception:
+                rec.details.append(f"unreadable channel record at byte {off}")
+        elif op == OP_MESSAGE:
+            if length >= 22:
+                ch = struct.unpack_from("<H", buf, off + 9)[0]
+                lt = struct.unpack_from("<Q", buf, off + 9 + 6)[0]
+                sc.loose.append((ch, lt, off + 9 + 22, length - 22))
+        elif op == OP_METADATA:
+            try:
+                md = _read(Metadata, buf[off + 9:end])
+                sc.metadata[md.name] = dict(md.metadata)
+            except Exception:
+                rec.details.append(f"unreadable metadata record at byte {off}")
+        elif op == OP_HEADER:
+            try:
+                sc.profile = bytes(buf[off + 9 + 4:end]).split(b"\x00")[0].decode(errors="replace")
+            except Exception:
+                pass
+        elif op == OP_FOOTER:
+            sc.footer = True
+            break
+        off = end
+    if not sc.footer and not rec.damaged:
+        rec.damaged = True
+        rec.stopped_at = f"byte {size} of {size} (no footer: the writer did not finish)"
+    return sc
+
+
+def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
+    """The chunk's record bytes, CRC-validated; None (and counted) when corrupt."""
+    import lz4.frame
+    import zstandard
+
+    raw = buf[ref.data_off:ref.data_off + ref.data_len]
+    try:
+        if ref.truncated:
+            if ref.compression == "zstd":
+                data = zstandard.ZstdDecompressor().decompressobj().decompress(bytes(raw))
+            elif ref.compression == "lz4":
+                data = lz4.frame.LZ4FrameDecompressor().decompress(bytes(raw))
+            else:
+                data = bytes(raw)
+            return np.frombuffer(data, dtype=np.uint8)
+        if ref.compression == "zstd":
+            data = zstandard.ZstdDecompressor().decompress(bytes(raw), max_output_size=ref.uncompressed_size)
+        elif ref.compression == "lz4":
+            data = lz4.frame.decompress(bytes(raw))
+        else:
+            data = raw
+        if len(data) != ref.uncompressed_size or (ref.crc and zlib.crc32(data) != ref.crc):
+            raise ValueError("CRC mismatch")
+    except Exception as exc:  # zstd/lz4 errors, CRC mismatch: the chunk is lost, the rest is not
+        rec.dropped_chunks += 1
+        rec.damaged = True
+        rec.details.append(f"dropped chunk at byte {ref.offset}: {type(exc).__name__}: {exc}")
+        return None
+    return np.frombuffer(data, dtype=np.uint8)
+
+
+class McapLog:
+    """An open MCAP file: topics, metadata, and decoding of chosen topics."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._file = open(path, "rb")
+        size = path.stat().st_size
+        self.size = size
+        self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+        self.scan = scan(self.buf, size, str(path))
+        self._inline_done = False
+        self._inline_counts: dict[int, int] = {}
+        self._inline_times: dict[int, tuple[int, int]] = {}
+        self._ensure_channels()
+
+    def close(self) -> None:
+        if isinstance(self.buf, mmap.mmap):
+            self.buf.close()
+        self._file.close()
+
+    # Channels and schemas often live inside chunks (the python writer puts them there); read
+    # those chunks whose channels are unknown until every channel is known.
+    def _ensure_channels(self) -> None:
+        from mcap.records import Channel, Schema
+
+        known = self.scan.channels
+        for ref in self.scan.chunks:
+            if ref.channels is not None and ref.channels <= set(known):
+                continue
+            data = _chunk_records(self.buf, ref, Recovery())
+            if data is None:
+                continue
+            ops, offs, lens, chans, times, _ = cdr.walk_records(data, 0, data.size)
+            for op, o, n in zip(ops, offs, lens):
+                if op == OP_SCHEMA:
+                    with _quiet():
+                        s = _read(Schema, data[o:o + n])
+                        self.scan.schemas.setdefault(s.id, s)
+                elif op == OP_CHANNEL:
+                    with _quiet():
+                        c = _read(Channel, data[o:o + n])
+                        known.setdefault(c.id, c)
+            if ref.channels is None or ref.truncated:
+                msg = ops == OP_MESSAGE
+                for ch in np.unique(chans[msg]):
+                    sel = msg & (chans == ch)
+                    ref.counts[int(ch)] = int(np.count_nonzero(sel))
+                    ref.times[int(ch)] = (int(times[sel].min()), int(times[sel].max()))
+                ref.channels = set(ref.counts)
+
+    def topics(self) -> list[TopicInfo]:
+        counts: dict[int, int] = {}
+        first: dict[int, int] = {}
+        last: dict[int, int] = {}
+        for ref in self.scan.chunks:
+            for ch, n in ref.counts.items():
+                counts[ch] = counts.get(ch, 0) + n
+                lo, hi = ref.times.get(ch, (None, None))
+                if lo is not None:
+                    first[ch] = min(first.get(ch, lo), lo)
+                    last[ch] = max(last.get(ch, hi), hi)
+        for ch, lt, _, _ in self.scan.loose:
+            counts[ch] = counts.get(ch, 0) + 1
+            first[ch] = min(first.get(ch, lt), lt)
+            last[ch] = max(last.get(ch, lt), lt)
+        out = []
+        for ch_id, ch in sorted(self.scan.channels.items()):
+            schema = self.scan.schemas.get(ch.schema_id)
+            out.append(TopicInfo(ch.topic, schema.name if schema else "(no schema)", counts.get(ch_id, 0),
+                                 first.get(ch_id), last.get(ch_id)))
+        return out
+
+    def _decoder(self, ch):
+        schema = self.scan.schemas.get(ch.schema_id)
+        enc = ch.message_encoding
+        if enc == "json":
+            return lambda data: json.loads(bytes(data))
+        if enc == "cdr":
+            from mcap_ros2.decoder import DecoderFactory
+
+            return DecoderFactory().decoder_for(enc, schema)
+        if enc == "protobuf":
+            from mcap_protobuf.decoder import DecoderFactory as PbFactory
+
+            return PbFactory().decoder_for(enc, schema)
+        return None
+
+    def read_topics(self, wanted: dict[str, str]) -> tuple[dict[str, Stream], int]:
+        """Decode the topics in `wanted` (topic -> role hint); returns streams and messages read."""
+        by_topic = {ch.topic: ch for ch in self.scan.channels.values()}
+        chans = {by_topic[t].id: t for t in wanted if t in by_topic}
+        rec = self.scan.recovery
+        parts: dict[int, list] = {c: [] for c in chans}  # per channel: (log_ns, payload list | block dict)
+        n_read = 0
+        for ref in self.scan.chunks:
+            if ref.channels is not None and not (ref.channels & set(chans)):
+                continue
+            data = _chunk_records(self.buf, ref, rec)
+            if data is None:
+                continue
+            ops, offs, lens, ch_arr, times, stop = cdr.walk_records(data, 0, data.size)
+            msg = ops == OP_MESSAGE
+            if ref.truncated:
+                n_salv = int(np.count_nonzero(msg & np.isin(ch_arr, list(chans))))
+                rec.salvaged_messages += n_salv
+            for ch in chans:
+                sel = msg & (ch_arr == ch)
+                if not np.any(sel):
+                    continue
+                o = offs[sel] + 22
+                n = lens[sel] - 22
+                parts[ch].append((times[sel], data, o, n))
+                n_read += int(np.count_nonzero(sel))
+        for ch, lt, o, n in self.scan.loose:
+            if ch in chans:
+                parts[ch].append((np.array([lt], np.int64), np.frombuffer(self.buf, np.uint8, n, o) if n else
+                                  np.zeros(0, np.uint8), np.array([0]), np.array([n])))
+                n_read += 1
+        streams = {}
+        for ch, topic in chans.items():
+            st = self._decode_channel(self.scan.channels[ch], parts[ch], wanted[topic])
+            if st is not None:
+                streams[topic] = st
+        rec.messages = n_read
+        return streams, n_read
+
+    def _decode_channel(self, ch, parts, role_hint: str) -> Stream | None:
+        schema = self.scan.schemas.get(ch.schema_id)
+        name = schema.name if schema else ""
+        adapter = ADAPTERS.get(name)
+        if adapter is None or not parts:
+            return None
+        if isinstance(adapter, OdometryAdapter) and ch.message_encoding == "cdr":
+            st = self._fast_odometry(ch.topic, parts, adapter)
+            if st is not None:
+                return st
+        decode = self._decoder(ch)
+        if decode is None:
+            return None
+        log_ns, msgs = [], []
+        bad = 0
+        for times, data, offs, lens in parts:
+            for t, o, n in zip(times, offs, lens):
+                try:
+                    msgs.append(decode(data[o:o + n].tobytes()))
+                    log_ns.append(t)
+                except Exception:
+                    bad += 1
+        if bad:
+            self.scan.recovery.details.append(f"{ch.topic}: {bad} message(s) failed to decode and were dropped")
+        if not msgs:
+            return None
+        log_arr = np.asarray(log_ns, dtype=np.int64)
+        if isinstance(adapter, Float64Adapter):
+            return adapter.from_messages(ch.topic, log_arr, msgs, side="a_s" if role_hint == "starboard" else "a_p")
+        return adapter.from_messages(ch.topic, log_arr, msgs)
+
+    def _fast_odometry(self, topic, parts, adapter: OdometryAdapter) -> Stream | None:
+        cols: dict[str, list] = {}
+        log_all = []
+        ned = None
+        for times, data, offs, lens in parts:
+            for length in np.unique(lens):
+                sel = lens == length
+                block = cdr.gather(data, offs[sel], int(length))
+                dec = cdr.decode_odometry_block(block)
+                if dec is None:
+                    return None
+                if ned is None:
+                    lay = cdr.odometry_layout(block[0])
+                    frame = bytes(block[0, 16:16 + max(lay["frame_len"] - 1, 0)]).decode(errors="replace")
+                    ned = is_ned_frame(frame)
+                for k, v in dec.items():
+                    cols.setdefault(k, []).append(v)
+                log_all.append(times[sel])
+        c = {k: np.concatenate(v) for k, v in cols.items()}
+        log_ns = np.concatenate(log_all)
+        t, _ = pick_times(c["stamp_sec"] * 1_000_000_000 + c["stamp_nsec"], log_ns)
+        return adapter.from_columns(topic, t, c, bool(ned))
+
+
+class _quiet:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return exc[0] is not None and issubclass(exc[0], Exception)
+
+
+def heading_units_by_source(topics: list[TopicInfo]) -> dict[str, str]:
+    out = {}
+    for t in topics:
+        ad = ADAPTERS.get(t.type)
+        units = getattr(ad, "heading_units", None)
+        if units:
+            out[t.name] = units
+    return out
+
+
+def vehicle_from_topics(topics: list[TopicInfo]) -> str | None:
+    names = [t.name.strip("/").split("/")[0] for t in topics if t.roles and t.name.count("/") >= 2]
+    return max(set(names), key=names.count) if names else None
+
+
+def read_mcap(path: Path, overrides: Overrides) -> "object":
+    log_ = McapLog(path)
+    try:
+        topics = log_.topics()
+        plan, warnings = plan_roles(topics, overrides, str(path))
+        wanted = {}
+        for role, topic in plan.items():
+            wanted.setdefault(topic, role)
+        streams, _ = log_.read_topics(wanted)
+        metadata = {}
+        if "auv_replay" in log_.scan.metadata:
+            raw = log_.scan.metadata["auv_replay"]
+            try:
+                metadata = json.loads(raw["scenario"]) if "scenario" in raw else dict(raw)
+            except (ValueError, TypeError):
+                metadata = dict(raw)
+        seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topics) if topics else "no topics"
+        rec = log_.scan.recovery
+        df = assemble([path], "mcap", streams, plan, overrides, metadata=metadata,
+                      vehicle=metadata.get("vehicle") or vehicle_from_topics(topics), recovery=rec, warnings=warnings,
+                      heading_units_default=heading_units_by_source(topics), label=str(path), seen=seen)
+        return df, topics, rec
+    finally:
+        log_.close()

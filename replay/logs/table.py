@@ -1,0 +1,197 @@
+"""The canonical table every reader returns, and the merge of multi-rate streams onto it.
+
+Columns (absent when not logged): t [s from log start], x y [m NED], psi [rad, unwrapped],
+u v [m/s body], r [rad/s], a_p a_s [%], lat lon [deg]. Merge rules, in one place:
+  * the timeline is the timestamps of the position stream, or of the heading stream when that
+    one is faster (and within the position span);
+  * continuous channels are interpolated linearly (heading after unwrapping);
+  * commands are held (zero-order hold: the last command at or before t);
+  * a channel's value is NaN wherever its own samples are further apart than `max_gap_s`:
+    gaps are kept, never bridged.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+CANONICAL_COLUMNS = ("t", "x", "y", "psi", "u", "v", "r", "a_p", "a_s", "lat", "lon")
+CONTINUOUS = ("x", "y", "psi", "u", "v", "r", "lat", "lon")
+HELD = ("a_p", "a_s")
+DEFAULT_MAX_GAP_S = 2.0
+
+
+@dataclass
+class Stream:
+    """One source's samples: integer ns times and SI/NED columns (psi in radians, lat/lon deg)."""
+
+    source: str
+    kind: str
+    t_ns: np.ndarray
+    data: dict[str, np.ndarray]
+
+    def __post_init__(self) -> None:
+        self.t_ns = np.asarray(self.t_ns, dtype=np.int64)
+        self.data = {k: np.asarray(v, dtype=np.float64) for k, v in self.data.items()}
+
+
+@dataclass
+class Recovery:
+    """What a damaged log yielded: counts, span and where reading stopped."""
+
+    damaged: bool = False
+    messages: int = 0
+    dropped_chunks: int = 0
+    salvaged_messages: int = 0
+    stopped_at: str | None = None
+    details: list[str] = field(default_factory=list)
+
+    def summary(self, span_s: float | None) -> str:
+        parts = [f"recovered {self.messages} messages"]
+        if span_s is not None:
+            parts.append(f"spanning {span_s:.1f} s")
+        if self.dropped_chunks:
+            parts.append(f"dropped {self.dropped_chunks} corrupt chunk(s)")
+        if self.salvaged_messages:
+            parts.append(f"salvaged {self.salvaged_messages} from a partly written chunk (no CRC)")
+        if self.stopped_at:
+            parts.append(f"stopped at {self.stopped_at}")
+        return ", ".join(parts)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
+    """Sort by time, drop duplicates and rows whose values are all NaN.
+
+    Returns (t, data, n_reordered_or_duplicate, n_empty)."""
+    order = np.argsort(t_ns, kind="stable")
+    unsorted = int(np.count_nonzero(np.diff(t_ns) < 0))
+    t_ns = t_ns[order]
+    data = {k: v[order] for k, v in data.items()}
+    keep = np.concatenate([[True], np.diff(t_ns) > 0]) if t_ns.size else np.zeros(0, bool)
+    dup = int(np.count_nonzero(~keep))
+    if data:
+        finite = np.zeros(t_ns.size, bool)
+        for v in data.values():
+            finite |= np.isfinite(v)
+    else:
+        finite = np.ones(t_ns.size, bool)
+    empty = int(np.count_nonzero(keep & ~finite))
+    keep &= finite
+    return t_ns[keep], {k: v[keep] for k, v in data.items()}, unsorted + dup, empty
+
+
+def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
+    ok = np.isfinite(v)
+    t_src, v = t_src[ok], v[ok]
+    if t_src.size == 0:
+        return np.full(t_dst.size, np.nan)
+    if t_src.size == 1:
+        out = np.full(t_dst.size, np.nan)
+        out[np.abs(t_dst - t_src[0]) <= max_gap_ns] = v[0]
+        return out
+    ts = (t_src - t_src[0]).astype(np.float64)
+    td = (t_dst - t_src[0]).astype(np.float64)
+    out = np.interp(td, ts, v)
+    i = np.clip(np.searchsorted(ts, td, side="right"), 1, ts.size - 1)
+    gap = ts[i] - ts[i - 1]
+    near = np.minimum(np.abs(td - ts[i - 1]), np.abs(td - ts[i]))
+    bad = (gap > max_gap_ns) & (near > 0)
+    bad |= (td < ts[0]) | (td > ts[-1])
+    out[bad] = np.nan
+    return out
+
+
+def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
+    ok = np.isfinite(v)
+    t_src, v = t_src[ok], v[ok]
+    out = np.full(t_dst.size, np.nan)
+    if t_src.size == 0:
+        return out
+    i = np.searchsorted(t_src, t_dst, side="right") - 1
+    valid = (i >= 0) & (t_dst - t_src[np.clip(i, 0, None)] <= max_gap_ns)
+    out[valid] = v[i[valid]]
+    return out
+
+
+def rate_hz(t_ns: np.ndarray) -> float:
+    if t_ns.size < 2:
+        return 0.0
+    return float(1e9 / np.median(np.diff(t_ns)))
+
+
+def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> tuple[pd.DataFrame, int]:
+    """Merge per-quantity streams (keys: column names) onto one timeline.
+
+    `streams` maps each canonical column to the stream that feeds it. Returns the table with
+    t in seconds from its start and the start time in ns.
+    """
+    pos_key = "x" if "x" in streams else ("lat" if "lat" in streams else None)
+    if pos_key is None and "psi" not in streams:
+        raise ValueError("no position or heading stream")
+    base = streams[pos_key] if pos_key else streams["psi"]
+    t_base = base.t_ns
+    if "psi" in streams and pos_key is not None:
+        hs = streams["psi"]
+        if rate_hz(hs.t_ns) > 1.2 * rate_hz(t_base) and hs.t_ns.size:
+            t_base = hs.t_ns[(hs.t_ns >= t_base[0]) & (hs.t_ns <= t_base[-1])]
+    max_gap_ns = max_gap_s * 1e9
+    cols: dict[str, np.ndarray] = {}
+    for name, st in streams.items():
+        v = st.data[name]
+        if name == "psi":
+            ok = np.isfinite(v)
+            v = v.copy()
+            v[ok] = np.unwrap(v[ok])
+        if name in HELD:
+            cols[name] = _held_values(st.t_ns, v, t_base, max_gap_ns)
+        else:
+            cols[name] = _interp_with_gaps(st.t_ns, v, t_base, max_gap_ns)
+    start = int(t_base[0])
+    df = pd.DataFrame({"t": (t_base - start) / 1e9})
+    for name in CANONICAL_COLUMNS[1:]:
+        if name in cols:
+            df[name] = cols[name]
+    return df, start
+
+
+def detect_heading_units(psi: np.ndarray, units: str, source: str, hint: str | None = None) -> str:
+    """'deg' or 'rad' for a scalar heading, from deg|rad|auto; refuses a forced unit that the
+    values contradict.
+
+    Evidence, strongest first: wraps of about 360 between samples mean degrees; a heading that
+    stays within ±2π while turning many times means radians; beyond that, values above 2π mean
+    degrees unless the name says radians (`hint`, e.g. the canonical, unwrapped `psi`).
+    """
+    finite = psi[np.isfinite(psi)]
+    if finite.size == 0:
+        return units if units != "auto" else (hint or "rad")
+    peak = float(np.max(np.abs(finite)))
+    steps = np.abs(np.diff(finite))
+    wraps_deg = bool(np.any((steps > 300) & (steps < 420)))
+    within_2pi = peak <= 2 * math.pi + 0.05
+    turns_rad = within_2pi and finite.size > 20 and float(np.ptp(np.unwrap(finite))) > 4 * math.pi
+    if units == "auto":
+        if wraps_deg:
+            return "deg"
+        if within_2pi:
+            return "rad"
+        return hint or "deg"
+    if units == "rad" and (wraps_deg or (peak > 2 * math.pi + 0.05 and hint != "rad" and np.max(steps, initial=0) > math.pi)):
+        raise ValueError(f"{source}: heading reaches {peak:.1f} and wraps by 360, which is degrees, not radians; "
+                         "use --heading-units deg or auto")
+    if units == "deg" and turns_rad:
+        raise ValueError(f"{source}: heading stays within ±2π while turning many times, which is radians, "
+                         "not degrees; use --heading-units rad or auto")
+    return units
