@@ -82,3 +82,30 @@ def test_homing_law_direction_in_csv_matches_the_target(tmp_path):
     late = df[df.t > 200]
     course = math.degrees(math.atan2(late.y.iloc[-1] - late.y.iloc[0], late.x.iloc[-1] - late.x.iloc[0]))
     assert abs(course) < 5.0  # the target is due North
+
+
+def test_simulate_writes_a_ros2_mission_log_with_sensor_models(tmp_path):
+    from replay.logs import open_log
+
+    out = tmp_path / "run.mcap"
+    res = run_cli("simulate", "--target", "0,0", "--start", "-30,10,0", "--duration", "300", "--gps-rate", "2",
+                  "--gps-noise", "0.2", "--compass-noise", "0.5", "--dvl-rate", "5", "--seed", "3",
+                  "--name", "mred", "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    log = open_log(out)
+    topics = {t.name: t for t in log.topics}
+    assert set(topics) == {"/mred/odom", "/mred/gps", "/mred/thrusters/port", "/mred/thrusters/starboard"}
+    assert abs(topics["/mred/gps"].rate_hz - 2.0) < 0.05 and abs(topics["/mred/odom"].rate_hz - 10.0) < 0.1
+    assert {"u", "v"} <= set(log.table.columns)  # the DVL gives surge and sway
+    md = log.table.attrs["metadata"]
+    assert md["seed"] == 3 and md["target"] == [0.0, 0.0] and md["law"]["law"] == "homing"
+    assert md["params"]["m_u"] == 37.0 and md["sensors"]["gps_noise_m"] == 0.2
+
+
+def test_the_seed_makes_runs_reproducible(tmp_path):
+    a, b, c = (tmp_path / n for n in ("a.mcap", "b.mcap", "c.mcap"))
+    for path, seed in ((a, 1), (b, 1), (c, 2)):
+        assert run_cli("simulate", "--target", "0,0", "--duration", "60", "--seed", str(seed), "-o", str(path)).returncode == 0
+    from replay.logs import read_log
+
+    assert np.array_equal(read_log(a).x, read_log(b).x) and not np.array_equal(read_log(a).x, read_log(c).x)

@@ -367,3 +367,94 @@ while True:
     assert res.recovery.damaged
     assert killed_at - last < 0.5 + 0.3  # one chunk period, plus scheduling slack
     assert res.table.t.iloc[-1] > 2.0
+
+
+FAROL_DEF = """std_msgs/Header header
+farol_msgs/GlobalPosition global_position
+farol_msgs/UTMPosition utm_position
+geometry_msgs/Vector3 body_velocity_inertial
+geometry_msgs/Vector3 orientation
+geometry_msgs/Vector3 orientation_rate
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+================================================================================
+MSG: farol_msgs/GlobalPosition
+float64 latitude
+float64 longitude
+float64 altitude
+================================================================================
+MSG: farol_msgs/UTMPosition
+float64 northing
+float64 easting
+string utm_zone
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+"""
+
+
+def test_farol2_navigation_state_in_radians(tmp_path):
+    path = tmp_path / "farol.mcap"
+    with open(path, "wb") as f:
+        w = Ros2Writer(f)
+        s = w.register_msgdef("farol_msgs/msg/NavigationState", FAROL_DEF)
+        for i in range(200):
+            t_ns = START_NS + i * 100_000_000
+            psi = (0.35 * i * 0.1) % (2 * math.pi)
+            w.write_message("/mred/nav/filter/state", s, {
+                "header": {"stamp": {"sec": t_ns // 10**9, "nanosec": t_ns % 10**9}, "frame_id": "mred"},
+                "global_position": {"latitude": 38.7 + 1e-6 * i, "longitude": -9.2, "altitude": 0.0},
+                "utm_position": {"northing": 4.29e6 + 0.11 * i, "easting": 482600.0, "utm_zone": "29N"},
+                "body_velocity_inertial": {"x": 0.0, "y": 0.0, "z": 0.0},
+                "orientation": {"x": 0.0, "y": 0.0, "z": psi},
+                "orientation_rate": {"x": 0.0, "y": 0.0, "z": 0.35}}, log_time=t_ns)
+        w.finish()
+    df = read_log(path)
+    assert df.attrs["heading_units"] == "rad" and df.attrs["vehicle"] == "mred"
+    assert np.allclose(df.psi, 0.035 * np.arange(200), atol=1e-9)  # unwrapped, radians untouched
+    assert np.allclose(df.x, df.x.iloc[1] * np.arange(200), rtol=1e-3) and abs(df.x.iloc[1] - 0.111) < 0.002
+    assert np.allclose(df.r, 0.35)
+
+
+def test_a_camera_topic_is_never_decoded(tmp_path, monkeypatch):
+    from replay.logs import mcaplog
+
+    path = tmp_path / "cam.mcap"
+    with open(path, "wb") as f:
+        w = Ros2Writer(f, chunk_size=256 * 1024)
+        s_img = w.register_msgdef("sensor_msgs/msg/Image", definition("sensor_msgs/Image"))
+        s_odo = w.register_msgdef("nav_msgs/msg/Odometry", definition("nav_msgs/Odometry"))
+        img = {"header": {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "cam"}, "height": 100, "width": 1000,
+               "encoding": "mono8", "is_bigendian": 0, "step": 1000, "data": bytes(np.random.default_rng(0).integers(0, 255, 100_000, dtype=np.uint8))}
+        for i in range(30):
+            t_ns = START_NS + i * 100_000_000
+            w.write_message("/camera/image", s_img, img, log_time=t_ns)
+            w.write_message("/v/odom", s_odo, {
+                "header": {"stamp": {"sec": t_ns // 10**9, "nanosec": t_ns % 10**9}, "frame_id": "odom"},
+                "child_frame_id": "b", "pose": {"pose": {"position": {"x": 0.0, "y": float(i), "z": 0.0},
+                                                         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                                                "covariance": [0.0] * 36},
+                "twist": {"twist": {"linear": {"x": 0.0, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.0}},
+                          "covariance": [0.0] * 36}}, log_time=t_ns)
+        w.finish()
+    decoded = []
+    real = mcaplog.McapLog._decode_channel
+
+    def spy(self, ch, parts, role):
+        decoded.append(ch.topic)
+        return real(self, ch, parts, role)
+
+    monkeypatch.setattr(mcaplog.McapLog, "_decode_channel", spy)
+    res = open_log(path)
+    assert decoded == ["/v/odom"]
+    assert np.allclose(res.table.x, np.arange(30))
+    cam = [t for t in res.topics if t.name == "/camera/image"][0]
+    assert cam.count == 30 and cam.roles == []

@@ -47,7 +47,15 @@ def _normalise(name: str) -> tuple[str, str | None]:
         unit = m.group(1).replace("°", "deg").replace("degrees", "deg").replace("µs", "us")
         raw = raw[:m.start()].strip()
     raw = re.sub(r"\s+", "_", raw)
+    m = re.fullmatch(r"(.+?)[_.](s|sec|ms|us|ns|deg|degrees|rad|m|mps|m_s|rad_s|deg_s|dps|pct|percent)", raw)
+    if m and unit is None:
+        unit = m.group(2).replace("degrees", "deg")
     return raw, unit
+
+
+def _base(name: str) -> str:
+    m = re.fullmatch(r"(.+?)[_.](s|sec|ms|us|ns|deg|degrees|rad|m|mps|m_s|rad_s|deg_s|dps|pct|percent)", name)
+    return m.group(1) if m else name
 
 
 def _unit_hint(name: str, unit: str | None) -> str | None:
@@ -76,7 +84,7 @@ def match_columns(columns: list[str], overrides: dict[str, str], label: str) -> 
         if role in found:
             continue
         for alias in names:
-            hits = [c for c in columns if c not in taken and (norm[c][0] == alias or norm[c][0].replace(" ", "_") == alias)]
+            hits = [c for c in columns if c not in taken and alias in (norm[c][0], _base(norm[c][0]))]
             if hits:
                 found[role] = hits[0]
                 units[role] = norm[hits[0]][1]

@@ -60,8 +60,10 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                     raise EOFError(f"byte {start}: {exc}") from None
                 data = src.read(n)
                 if len(data) < n:
+                    if header.get_uint8("op") == 5:  # the chunk being written when power went
+                        yield header, data, True
                     raise EOFError(f"byte {start}: record data cut off")
-                yield header, data
+                yield header, data, False
 
         def handle(header, data):
             op = header.get_uint8("op")
@@ -83,26 +85,48 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                 rec.messages += 1
 
         try:
-            for header, data in records(f, size):
+            for header, data, partial in records(f, size):
                 op = header.get_uint8("op")
                 if op == 5:  # chunk: its records, decompressed
+                    comp = header.get_string("compression")
                     try:
-                        inner = decompressors[header.get_string("compression")](data)
+                        inner = _partial_decompress(comp, data) if partial else decompressors[comp](data)
                     except Exception as exc:
                         rec.dropped_chunks += 1
                         rec.details.append(f"{path.name}: dropped a chunk: {type(exc).__name__}")
                         continue
                     src = io.BytesIO(inner)
+                    before = rec.messages
                     try:
-                        for h2, d2 in records(src, len(inner)):
+                        for h2, d2, _ in records(src, len(inner)):
                             handle(h2, d2)
                     except EOFError as exc:
-                        rec.details.append(f"{path.name}: chunk cut short at {exc}")
+                        if not partial:
+                            rec.details.append(f"{path.name}: chunk cut short at {exc}")
+                    if partial:
+                        rec.salvaged_messages += rec.messages - before
                 elif op in (2, 7):
                     handle(header, data)
+                if partial:
+                    break
         except EOFError as exc:
             rec.stopped_at = f"{path.name} {exc}"
     return fd
+
+
+def _partial_decompress(compression: str, data: bytes) -> bytes:
+    """As much of a cut-off chunk as its compression lets us recover."""
+    if compression == "none":
+        return data
+    if compression == "bz2":
+        import bz2
+
+        return bz2.BZ2Decompressor().decompress(data)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(data)
+    raise ValueError(f"compression {compression!r}")
 
 
 def _indexed_bag(path: Path, rec: Recovery) -> _FileData:

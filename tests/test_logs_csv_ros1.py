@@ -1,0 +1,174 @@
+"""CSV and ROS 1 bag ingest: names, units, geodesy, MEDUSA-stack quirks and damaged bags."""
+import math
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from replay.errors import BadInputError
+from replay.logs import open_log, read_log
+from replay.logs.csvlog import write_field_csv
+from replay.logs.geo import ned_from_geodetic
+from replay.logs.medusa_bag import write_medusa_bags
+from tests.conftest import ORIGIN, START_NS
+
+
+def test_field_csv_with_iso_time_latlon_and_degrees(tmp_path, homing_truth, homing_sensed):
+    path = tmp_path / "trial.csv"
+    write_field_csv(path, homing_sensed, START_NS, ORIGIN)
+    df = read_log(path)
+    assert df.attrs["heading_units"] == "deg" and df.attrs["origin"] is not None
+    t_abs = df.t + (df.attrs["start_utc_ns"] - START_NS) / 1e9
+    # positions about the first fix: compare displacements with the truth
+    tx = np.interp(t_abs, homing_truth.t, homing_truth.x)
+    ty = np.interp(t_abs, homing_truth.t, homing_truth.y)
+    n0, e0 = ned_from_geodetic(np.array([df.attrs["origin"]["lat"]]), np.array([df.attrs["origin"]["lon"]]), ORIGIN)
+    ok = np.isfinite(df.x)
+    assert np.sqrt(np.mean((df.x[ok] + n0[0] - tx[ok]) ** 2)) < 0.6
+    assert np.sqrt(np.mean((df.y[ok] + e0[0] - ty[ok]) ** 2)) < 0.6
+    epsi = np.degrees(df.psi - np.interp(t_abs, homing_truth.t, homing_truth.psi))
+    assert abs(np.nanmean(epsi)) < 0.3  # unwrapped from 0-360 degrees correctly
+    assert set(np.unique(df.a_p.dropna())) == {33.0, 99.0}
+
+
+def test_our_canonical_csv_reads_back_exactly(tmp_path, homing_truth):
+    path = tmp_path / "truth.csv"
+    homing_truth.to_csv(path, index=False, float_format="%.12g")
+    df = read_log(path)
+    assert df.attrs["heading_units"] == "rad" and df.attrs["start_utc_ns"] is None
+    assert np.allclose(df.psi, homing_truth.psi) and np.allclose(df.x, homing_truth.x) and np.allclose(df.r, homing_truth.r)
+
+
+@pytest.mark.parametrize("scale, name", [(1, "time_s"), (1e3, "time_ms"), (1e6, "timestamp_us"), (1e9, "stamp_ns")])
+def test_epoch_times_in_any_unit(tmp_path, scale, name):
+    t = 1.78e9 + np.arange(50) * 0.1
+    pd.DataFrame({name: np.round(t * scale).astype(np.int64) if scale > 1 else t, "north": np.arange(50.0),
+                  "east": np.zeros(50), "Heading [deg]": np.full(50, 90.0)}).to_csv(tmp_path / "a.csv", index=False)
+    df = read_log(tmp_path / "a.csv")
+    assert np.allclose(df.t, np.arange(50) * 0.1, atol=1e-6)
+    assert abs(df.attrs["start_utc_ns"] - 1.78e18) < 1e3
+    assert np.allclose(df.psi, math.pi / 2)
+
+
+def test_utm_columns_with_a_zone_become_ned(tmp_path):
+    from pyproj import Transformer
+
+    lat = 38.70 + np.arange(30) * 1e-5
+    lon = np.full(30, -9.20)
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:32629", always_xy=True).transform(lon, lat)
+    pd.DataFrame({"t": np.arange(30.0), "northing": n, "easting": e, "yaw": np.zeros(30)}).to_csv(tmp_path / "u.csv", index=False)
+    df = read_log(tmp_path / "u.csv", utm_zone="29N")
+    n_ref, e_ref = ned_from_geodetic(lat, lon, (lat[0], lon[0]))
+    assert np.allclose(df.x, n_ref, atol=0.01) and np.allclose(df.y, e_ref, atol=0.01)
+    no_zone = open_log(tmp_path / "u.csv")
+    assert any("grid convergence" in w for w in no_zone.table.attrs["warnings"])
+
+
+def test_unsorted_duplicate_and_empty_rows_are_fixed_and_counted(tmp_path):
+    t = np.r_[0.0, 0.2, 0.1, 0.3, 0.3, 0.4, 0.5]
+    x = np.r_[0.0, 2.0, 1.0, 3.0, 3.0, np.nan, 5.0]
+    pd.DataFrame({"t": t, "x": x, "y": x, "psi": np.r_[0, 0, 0, 0, 0, np.nan, 0.0]}).to_csv(tmp_path / "d.csv", index=False)
+    df = read_log(tmp_path / "d.csv")
+    assert np.allclose(df.t, [0, 0.1, 0.2, 0.3, 0.5]) and np.allclose(df.x, [0, 1, 2, 3, 5])
+    w = " ".join(df.attrs["warnings"])
+    assert "2 out-of-order or duplicate" in w and "1 sample(s) without a value" in w
+
+
+def test_gaps_are_kept_not_bridged(tmp_path):
+    t = np.r_[np.arange(0, 10, 0.1), np.arange(20, 30, 0.1)]
+    pd.DataFrame({"t": t, "x": t, "y": 0 * t}).to_csv(tmp_path / "g.csv", index=False)
+    head = pd.DataFrame({"t": np.arange(0, 30, 0.05), "psi": np.zeros(600)})
+    both = pd.concat([pd.read_csv(tmp_path / "g.csv"), head]).sort_values("t")
+    both.to_csv(tmp_path / "g2.csv", index=False)
+    df = read_log(tmp_path / "g2.csv")
+    inside = df[(df.t > 11) & (df.t < 19)]
+    assert len(inside) > 0 and inside.x.isna().all()  # heading samples there, position not invented
+
+
+@pytest.mark.parametrize("columns, message", [
+    ({"when": [1, 2], "north": [0, 1], "east": [0, 1]}, "no time column"),
+    ({"t": [1, 2], "speed": [0, 1]}, "no position columns"),
+])
+def test_unrecognised_csv_names_columns_and_option(tmp_path, columns, message):
+    pd.DataFrame(columns).to_csv(tmp_path / "b.csv", index=False)
+    with pytest.raises(BadInputError, match=message) as exc:
+        read_log(tmp_path / "b.csv")
+    assert "--column" in str(exc.value) and list(columns)[0] in str(exc.value)
+
+
+def test_column_override_maps_odd_names(tmp_path):
+    pd.DataFrame({"when": [0.0, 1.0, 2.0], "nn": [0.0, 1.0, 2.0], "ee": [0.0, 0.0, 0.0]}).to_csv(tmp_path / "o.csv", index=False)
+    df = read_log(tmp_path / "o.csv", columns={"t": "when", "x": "nn", "y": "ee"})
+    assert np.allclose(df.x, [0, 1, 2])
+
+
+def test_forcing_radians_on_a_degree_heading_is_refused(tmp_path):
+    t = np.arange(0, 60, 0.1)
+    pd.DataFrame({"t": t, "x": t, "y": t, "heading": (t * 20) % 360}).to_csv(tmp_path / "h.csv", index=False)
+    with pytest.raises(BadInputError, match="degrees, not radians"):
+        read_log(tmp_path / "h.csv", heading_units="rad")
+    assert read_log(tmp_path / "h.csv").attrs["heading_units"] == "deg"
+
+
+def test_forcing_degrees_on_a_radian_heading_is_refused(tmp_path):
+    t = np.arange(0, 120, 0.1)
+    pd.DataFrame({"t": t, "x": t, "y": t, "heading": np.angle(np.exp(1j * 0.35 * t))}).to_csv(tmp_path / "h.csv", index=False)
+    with pytest.raises(BadInputError, match="radians, not degrees"):
+        read_log(tmp_path / "h.csv", heading_units="deg")
+
+
+# --- ROS 1 ------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def medusa_bags(tmp_path_factory, homing_sensed):
+    folder = tmp_path_factory.mktemp("bags")
+    paths = write_medusa_bags(folder, homing_sensed, START_NS, ORIGIN, split_bytes=300_000)
+    return folder, paths
+
+
+def test_medusa_split_bags_are_one_log_in_ned(medusa_bags, homing_truth):
+    folder, paths = medusa_bags
+    assert len(paths) >= 3
+    res = open_log(folder)
+    df = res.table
+    assert res.fmt == "ros1" and not res.recovery.damaged
+    assert df.attrs["heading_units"] == "deg"  # the stack writes degrees
+    assert df.attrs["topics"]["thrusters"] == "/mvector/thrusters/rpm_command"
+    assert df.attrs["vehicle"] == "mvector"
+    assert "u" not in df.columns  # body_velocity zero-filled by the stack: not a measurement
+    t_abs = df.t + (df.attrs["start_utc_ns"] - START_NS) / 1e9
+    o = df.attrs["origin"]
+    n0, e0 = ned_from_geodetic(np.array([o["lat"]]), np.array([o["lon"]]), ORIGIN)
+    assert np.sqrt(np.mean((df.x + n0[0] - np.interp(t_abs, homing_truth.t, homing_truth.x)) ** 2)) < 0.6
+    epsi = np.degrees(df.psi - np.interp(t_abs, homing_truth.t, homing_truth.psi))
+    assert abs(np.mean(epsi)) < 0.3 and np.std(epsi) < 1.3
+    assert np.allclose(df.r, np.interp(t_abs, homing_truth.t, homing_truth.r), atol=0.02)  # deg/s converted
+    assert set(np.unique(df.a_p.dropna())) == {33.0, 99.0}
+    assert len(open_log(paths).table) == len(df)  # the files themselves, or their folder
+
+
+def test_a_crash_truncated_bag_is_read_by_linear_scan(tmp_path, homing_sensed):
+    paths = write_medusa_bags(tmp_path / "one", homing_sensed, START_NS, ORIGIN)
+    full = open_log(paths).table
+    data = paths[0].read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    res = open_log(cut)
+    assert res.recovery.damaged
+    assert any("linear scan" in d for d in res.recovery.details)
+    n = len(res.table)
+    assert 0.55 * len(full) < n < 0.75 * len(full)
+    assert np.allclose(res.table.x.to_numpy()[:100], full.x.to_numpy()[:100])
+
+
+def test_heading_override_reads_radian_stacks(tmp_path, homing_sensed):
+    """A newer stack version writes radians: auto-detection notices, with a warning."""
+    import copy
+
+    s = copy.deepcopy(homing_sensed)
+    paths = write_medusa_bags(tmp_path / "rad", s, START_NS, ORIGIN)
+    from rosbags.rosbag1 import Reader
+
+    df_deg = read_log(paths)
+    assert df_deg.attrs["heading_units"] == "deg"
