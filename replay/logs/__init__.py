@@ -58,6 +58,9 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
     if missing:
         raise BadInputError(f"{', '.join(missing)}: no such file")
     fmt = detect_format(paths)
+    from .table import start_hashing
+
+    start_hashing([q for p in paths for q in (sorted(p.glob("*.bag")) if p.is_dir() else [p])])
     if fmt != "ros1" and len(paths) > 1:
         raise BadInputError(f"{paths[1]}: only ROS 1 bags come as split sets; pass one {fmt} file")
     try:

@@ -115,6 +115,30 @@ def decode_odometry_block(block: np.ndarray) -> dict[str, np.ndarray] | None:
     return out
 
 
+def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[str, np.ndarray] | None:
+    """Decode equal-length Odometry messages at `offsets` in `buf`, gathering only the bytes of
+    the fields we use; None if their layouts differ (then the generic decoder takes over)."""
+    layout = odometry_layout(buf[offsets[0]:offsets[0] + length])
+    if layout is None:
+        return None
+    head = gather(buf, offsets, 16)
+    if not (np.all(head[:, 0:4] == head[0, 0:4]) and np.all(head[:, 12:16] == head[0, 12:16])):
+        return None
+
+    def col(off: int, dtype: str = "<f8") -> np.ndarray:
+        return gather(buf, offsets + off, np.dtype(dtype).itemsize).view(dtype).ravel()
+
+    out = {"stamp_sec": head[:, 4:8].copy().view("<i4").ravel().astype(np.int64),
+           "stamp_nsec": head[:, 8:12].copy().view("<u4").ravel().astype(np.int64)}
+    for i, name in enumerate(ODOM_FIELDS):
+        out[name] = col(layout["pose"] + 8 * i)
+    for i, name in enumerate(TWIST_FIELDS):
+        out[name] = col(layout["twist"] + 8 * i)
+    out["cov_vx"] = col(layout["twist"] + 8 * 6)
+    out["cov_wz"] = col(layout["twist"] + 8 * (6 + 35))
+    return out
+
+
 @njit(cache=True)
 def walk_records(buf, start, end):
     """Records of an MCAP chunk's record region buf[start:end].

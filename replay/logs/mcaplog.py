@@ -113,9 +113,26 @@ def _resync(buf, start: int, size: int) -> int | None:
     return best
 
 
+def _message_index(buf, start: int, end: int) -> tuple[int, int, int, int] | None:
+    """(channel id, entries, first and last log time) of a MessageIndex record body.
+
+    Parsed with numpy rather than mcap's MessageIndex class, which reads each entry in Python
+    (half the ingest time of a large log)."""
+    if end - start < 6:
+        return None
+    ch, nbytes = struct.unpack_from("<HI", buf, start)
+    if nbytes % 16 or start + 6 + nbytes != end:
+        return None
+    if nbytes == 0:
+        return ch, 0, 0, 0
+    entries = np.frombuffer(buf, dtype="<u8", count=nbytes // 8, offset=start + 6)
+    times = entries[0::2]
+    return ch, int(times.size), int(times.min()), int(times.max())
+
+
 def scan(buf, size: int, label: str) -> Scan:
     """Walk the top-level records: schemas, channels, chunk headers with their message indexes."""
-    from mcap.records import Channel, Metadata, MessageIndex, Schema
+    from mcap.records import Channel, Metadata, Schema
 
     sc = Scan()
     rec = sc.recovery
@@ -163,16 +180,17 @@ def scan(buf, size: int, label: str) -> Scan:
                 rec.stopped_at = f"byte {off} of {size} (file truncated inside the last chunk)"
                 break
         elif op == OP_MESSAGE_INDEX and last_chunk is not None:
-            try:
-                mi = _read(MessageIndex, buf[off + 9:end])
+            parsed_index = _message_index(buf, off + 9, end)
+            if parsed_index is None:  # a damaged index only costs the chunk-skipping shortcut
+                last_chunk.channels = None
+            else:
+                ch, n, lo, hi = parsed_index
                 if last_chunk.channels is None:
                     last_chunk.channels = set()
-                last_chunk.channels.add(mi.channel_id)
-                last_chunk.counts[mi.channel_id] = len(mi.records)
-                if mi.records:
-                    last_chunk.times[mi.channel_id] = (min(r[0] for r in mi.records), max(r[0] for r in mi.records))
-            except Exception:  # a damaged index only costs the chunk-skipping shortcut
-                last_chunk.channels = None
+                last_chunk.channels.add(ch)
+                last_chunk.counts[ch] = n
+                if n:
+                    last_chunk.times[ch] = (lo, hi)
         elif op == OP_SCHEMA:
             try:
                 s = _read(Schema, buf[off + 9:end])
@@ -216,7 +234,7 @@ def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
     import lz4.frame
     import zstandard
 
-    raw = buf[ref.data_off:ref.data_off + ref.data_len]
+    raw = memoryview(buf)[ref.data_off:ref.data_off + ref.data_len]  # no copy of uncompressed chunks
     try:
         if ref.truncated:
             if ref.compression == "zstd":
@@ -227,12 +245,14 @@ def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
                 data = bytes(raw)
             return np.frombuffer(data, dtype=np.uint8)
         if ref.compression == "zstd":
-            data = zstandard.ZstdDecompressor().decompress(bytes(raw), max_output_size=ref.uncompressed_size)
+            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=ref.uncompressed_size)
         elif ref.compression == "lz4":
-            data = lz4.frame.decompress(bytes(raw))
+            data = lz4.frame.decompress(raw)
         else:
             data = raw
-        if len(data) != ref.uncompressed_size or (ref.crc and zlib.crc32(data) != ref.crc):
+        if len(data) != ref.uncompressed_size:
+            raise ValueError(f"chunk holds {len(data)} bytes, its header says {ref.uncompressed_size}")
+        if ref.crc and zlib.crc32(data) != ref.crc:
             raise ValueError("CRC mismatch")
     except Exception as exc:  # zstd/lz4 errors, CRC mismatch: the chunk is lost, the rest is not
         rec.dropped_chunks += 1
@@ -259,7 +279,10 @@ class McapLog:
 
     def close(self) -> None:
         if isinstance(self.buf, mmap.mmap):
-            self.buf.close()
+            try:
+                self.buf.close()
+            except BufferError:  # a view is still alive; the mapping goes with it
+                pass
         self._file.close()
 
     # Channels and schemas often live inside chunks (the python writer puts them there); read
@@ -406,13 +429,13 @@ class McapLog:
         for times, data, offs, lens in parts:
             for length in np.unique(lens):
                 sel = lens == length
-                block = cdr.gather(data, offs[sel], int(length))
-                dec = cdr.decode_odometry_block(block)
+                dec = cdr.decode_odometry(data, offs[sel], int(length))
                 if dec is None:
                     return None
                 if ned is None:
-                    lay = cdr.odometry_layout(block[0])
-                    frame = bytes(block[0, 16:16 + max(lay["frame_len"] - 1, 0)]).decode(errors="replace")
+                    first = data[offs[sel][0]:offs[sel][0] + int(length)]
+                    lay = cdr.odometry_layout(first)
+                    frame = bytes(first[16:16 + max(lay["frame_len"] - 1, 0)]).decode(errors="replace")
                     ned = is_ned_frame(frame)
                 for k, v in dec.items():
                     cols.setdefault(k, []).append(v)

@@ -63,12 +63,34 @@ class Recovery:
         return ", ".join(parts)
 
 
-def sha256(path: Path) -> str:
+def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 22), b""):
             h.update(block)
     return h.hexdigest()
+
+
+_HASHES: dict = {}
+
+
+def start_hashing(paths) -> None:
+    """Hash the input files on a background thread (hashlib releases the GIL), so a large log
+    is hashed while it is parsed."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=1)
+    for p in paths:
+        key = (str(p), Path(p).stat().st_mtime_ns, Path(p).stat().st_size)
+        if key not in _HASHES:
+            _HASHES[key] = pool.submit(_sha256, Path(p))
+    pool.shutdown(wait=False)
+
+
+def sha256(path: Path) -> str:
+    key = (str(path), Path(path).stat().st_mtime_ns, Path(path).stat().st_size)
+    fut = _HASHES.pop(key, None)
+    return fut.result() if fut is not None else _sha256(Path(path))
 
 
 def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
