@@ -115,12 +115,12 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
     if not output_rate > 0:
         raise BadInputError(f"--output-rate: must be positive, got {output_rate}")
     if law != "constant":
-        if da < 0:
-            raise BadInputError(f"--da: must be >= 0, got {da}")
-        if da > a0:
-            raise BadInputError(f"--da: {da} exceeds --a0 {a0}; the low command a0-da would reverse the thruster")
-        if a0 + da > 100:
-            raise BadInputError(f"--a0/--da: a0+da = {a0 + da} exceeds the command range of 100")
+        from sim.laws import check_switching
+
+        try:
+            check_switching(a0, da)
+        except ValueError as exc:
+            raise BadInputError(f"--a0/--da: {exc}") from None
     if law == "homing" and tgt is None:
         raise BadInputError("--target: the homing law needs a target N,E in metres")
     if law == "constant":
@@ -245,15 +245,10 @@ def info(log_paths, topics, columns, heading_units, time_units, origin, utm_zone
 def ingest(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, output):
     """Write a log's canonical table (t x y psi u v r a_p a_s lat lon; SI, NED)."""
     from .info import write_table
-    from .io_util import atomic_path
+    from .io_util import atomic_path, check_output
     from .logs import open_log
 
-    out = Path(output)
-    suffix = out.suffix.lower()
-    if suffix not in (".parquet", ".csv"):
-        raise BadInputError(f"-o {out}: unknown output format {suffix or '(none)'}; use .parquet or .csv")
-    if not out.parent.exists():
-        raise BadInputError(f"-o {out}: folder {out.parent} does not exist")
+    out, suffix = check_output(output, (".parquet", ".csv"))
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
     df = res.table

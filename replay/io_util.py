@@ -7,6 +7,19 @@ import tempfile
 from pathlib import Path
 
 
+def check_output(output: str | Path, allowed: tuple[str, ...]) -> tuple[Path, str]:
+    """The output path and its suffix, or a one-line error naming what -o accepts."""
+    from .errors import BadInputError
+
+    path = Path(output)
+    suffix = path.suffix.lower()
+    if suffix not in allowed:
+        raise BadInputError(f"-o {path}: unknown output format {suffix or '(none)'}; use {' or '.join(allowed)}")
+    if not path.parent.exists():
+        raise BadInputError(f"-o {path}: folder {path.parent} does not exist")
+    return path, suffix
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path):
     """Yield a temporary path in the target's folder; rename it onto `path` only on success."""

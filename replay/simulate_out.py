@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .errors import BadInputError
-from .io_util import atomic_path
+from .io_util import atomic_path, check_output
 
 CANONICAL_SIM_COLUMNS = ["t", "x", "y", "psi", "u", "v", "r", "a_p", "a_s"]
 DEFAULT_START_UTC_NS = 1_780_308_000_000_000_000  # 2026-06-01T10:00:00Z
@@ -22,12 +21,7 @@ def write_simulation(traj: pd.DataFrame, output: str | Path, *, sensors=None, se
                      origin: tuple[float, float] = (38.70, -9.20), vehicle: str = "medusa",
                      start_utc_ns: int = DEFAULT_START_UTC_NS) -> Path:
     """Write `traj` to `output` atomically (.csv truth, or .mcap sensor log)."""
-    path = Path(output)
-    suffix = path.suffix.lower()
-    if suffix not in (".csv", ".mcap"):
-        raise BadInputError(f"-o {path}: unknown output format {suffix or '(none)'}; use .csv or .mcap")
-    if not path.parent.exists():
-        raise BadInputError(f"-o {path}: folder {path.parent} does not exist")
+    path, suffix = check_output(output, (".csv", ".mcap"))
     with atomic_path(path) as tmp:
         if suffix == ".csv":
             traj[CANONICAL_SIM_COLUMNS].to_csv(tmp, index=False, float_format="%.9g")

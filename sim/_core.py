@@ -126,6 +126,19 @@ def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+@njit(cache=True, inline="always")
+def _record(ev, k, t, s, mode):
+    """Store switch event k (time, position, heading, new level); False when the buffer is full."""
+    if k >= ev.shape[0]:
+        return False
+    ev[k, 0] = t
+    ev[k, 1] = s[0]
+    ev[k, 2] = s[1]
+    ev[k, 3] = s[2]
+    ev[k, 4] = mode
+    return True
+
+
 @njit(cache=True, fastmath=_FAST)
 def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
             pre_code, pre_lp, fault_t, post_code, post_lp,
@@ -163,7 +176,6 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
     n_cmd = cmd_t.shape[0]
     n_ev = 0
     n_sl = 0
-    max_ev = ev.shape[0]
     max_sl = sl.shape[0]
     status = STATUS_OK
     sliding = False
@@ -196,13 +208,7 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
                 if need_eval or tick or sliding or not has_mode:
                     new_mode = 1.0 if _switch_fn(code, lp, cl, sl_, s, c0, s0_) >= 0.0 else -1.0
                     if has_mode and new_mode != mode:
-                        if n_ev < max_ev:
-                            ev[n_ev, 0] = t
-                            ev[n_ev, 1] = s[0]
-                            ev[n_ev, 2] = s[1]
-                            ev[n_ev, 3] = s[2]
-                            ev[n_ev, 4] = new_mode
-                        else:
+                        if not _record(ev, n_ev, t, s, new_mode):
                             status = STATUS_EVENTS_TRUNCATED
                         n_ev += 1
                     mode = new_mode
@@ -311,13 +317,7 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
                     s[i] = tmp[i]
                 t += b
                 mode = -mode
-                if n_ev < max_ev:
-                    ev[n_ev, 0] = t
-                    ev[n_ev, 1] = s[0]
-                    ev[n_ev, 2] = s[1]
-                    ev[n_ev, 3] = s[2]
-                    ev[n_ev, 4] = mode
-                else:
+                if not _record(ev, n_ev, t, s, mode):
                     status = STATUS_EVENTS_TRUNCATED
                 n_ev += 1
                 if t - last_sw < zeno_dwell:

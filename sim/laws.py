@@ -21,7 +21,8 @@ N_LAW_PARAMS = 8
 SWITCHING_LAWS = (LAW_DIRECTION, LAW_HOMING)
 
 
-def _check_switching(a0: float, da: float) -> None:
+def check_switching(a0: float, da: float) -> None:
+    """Raise ValueError unless a0 ± da is a valid pair of forward commands."""
     if not (math.isfinite(a0) and math.isfinite(da)):
         raise ValueError("a0 and da must be finite")
     if da < 0:
@@ -60,7 +61,7 @@ class DirectionLaw:
     axis: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_switching(self.a0, self.da)
+        check_switching(self.a0, self.da)
 
     @classmethod
     def toward(cls, a0: float, da: float, dpsi: float, psi_r: float) -> "DirectionLaw":
@@ -87,7 +88,7 @@ class HomingLaw:
     target: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
-        _check_switching(self.a0, self.da)
+        check_switching(self.a0, self.da)
         object.__setattr__(self, "target", (float(self.target[0]), float(self.target[1])))
 
     def encode(self) -> tuple[int, np.ndarray]:

@@ -130,7 +130,7 @@ def parse_time(col: pd.Series, name: str, unit_note: str | None, units: str, lab
             ts = pd.to_datetime(col, utc=True, errors="coerce")
         ns = ts.to_numpy(dtype="datetime64[ns]").astype("int64").astype(float)
         ns[ts.isna().to_numpy()] = np.nan
-        if np.isfinite(ns).mean() < 0.5:
+        if ns.size == 0 or np.isfinite(ns).mean() < 0.5:
             raise BadInputError(f"{label}: time column {name!r} is neither numbers nor ISO-8601 times; "
                                 "name the right one with --column t=COLUMN")
         return ns, True, "iso8601"

@@ -130,9 +130,25 @@ def _message_index(buf, start: int, end: int) -> tuple[int, int, int, int] | Non
     return ch, int(times.size), int(times.min()), int(times.max())
 
 
+def _register(sc: "Scan", op: int, body) -> bool:
+    """Add a Schema or Channel record (parsed by mcap's record classes) to the scan."""
+    from mcap.records import Channel, Schema
+
+    try:
+        if op == OP_SCHEMA:
+            rec = _read(Schema, body)
+            sc.schemas.setdefault(rec.id, rec)
+        else:
+            rec = _read(Channel, body)
+            sc.channels.setdefault(rec.id, rec)
+    except Exception:  # any parse failure of a damaged record
+        return False
+    return True
+
+
 def scan(buf, size: int, label: str) -> Scan:
     """Walk the top-level records: schemas, channels, chunk headers with their message indexes."""
-    from mcap.records import Channel, Metadata, Schema
+    from mcap.records import Metadata
 
     sc = Scan()
     rec = sc.recovery
@@ -191,18 +207,9 @@ def scan(buf, size: int, label: str) -> Scan:
                 last_chunk.counts[ch] = n
                 if n:
                     last_chunk.times[ch] = (lo, hi)
-        elif op == OP_SCHEMA:
-            try:
-                s = _read(Schema, buf[off + 9:end])
-                sc.schemas.setdefault(s.id, s)
-            except Exception:
-                rec.details.append(f"unreadable schema record at byte {off}")
-        elif op == OP_CHANNEL:
-            try:
-                c = _read(Channel, buf[off + 9:end])
-                sc.channels.setdefault(c.id, c)
-            except Exception:
-                rec.details.append(f"unreadable channel record at byte {off}")
+        elif op in (OP_SCHEMA, OP_CHANNEL):
+            if not _register(sc, op, buf[off + 9:end]):
+                rec.details.append(f"unreadable {'schema' if op == OP_SCHEMA else 'channel'} record at byte {off}")
         elif op == OP_MESSAGE:
             if length >= 22:
                 ch = struct.unpack_from("<H", buf, off + 9)[0]
@@ -288,8 +295,6 @@ class McapLog:
     # Channels and schemas often live inside chunks (the python writer puts them there); read
     # those chunks whose channels are unknown until every channel is known.
     def _ensure_channels(self) -> None:
-        from mcap.records import Channel, Schema
-
         known = self.scan.channels
         for ref in self.scan.chunks:
             if ref.channels is not None and ref.channels <= set(known):
@@ -299,14 +304,8 @@ class McapLog:
                 continue
             ops, offs, lens, chans, times, _ = cdr.walk_records(data, 0, data.size)
             for op, o, n in zip(ops, offs, lens):
-                if op == OP_SCHEMA:
-                    with _quiet():
-                        s = _read(Schema, data[o:o + n])
-                        self.scan.schemas.setdefault(s.id, s)
-                elif op == OP_CHANNEL:
-                    with _quiet():
-                        c = _read(Channel, data[o:o + n])
-                        known.setdefault(c.id, c)
+                if op in (OP_SCHEMA, OP_CHANNEL):
+                    _register(self.scan, int(op), data[o:o + n])
             if ref.channels is None or ref.truncated:
                 msg = ops == OP_MESSAGE
                 for ch in np.unique(chans[msg]):
@@ -444,14 +443,6 @@ class McapLog:
         log_ns = np.concatenate(log_all)
         t, _ = pick_times(c["stamp_sec"] * 1_000_000_000 + c["stamp_nsec"], log_ns)
         return adapter.from_columns(topic, t, c, bool(ned))
-
-
-class _quiet:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return exc[0] is not None and issubclass(exc[0], Exception)
 
 
 def heading_units_by_source(topics: list[TopicInfo]) -> dict[str, str]:
