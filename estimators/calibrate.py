@@ -1,0 +1,214 @@
+"""Calibration of Δψ and V_f from a recorded spiral (paper Remark 3, Figure 7), with honest
+95 % confidence intervals, the transient found by a cycle-to-cycle test, and the current
+taken out when a constant-command phase in the log measures it.
+
+Works on the canonical table (t, x, y, psi, a_p[, a_s]); knows no file formats.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.stats import t as student
+
+from .current import Current, constant_phases, current_from_circles
+from .errors import EstimationError, TooLittleData
+from .regression import fit_drift, segment_centroids, slope_covariance
+from .spiral import Switches, find_switches, switching_axis, wrap
+
+MIN_PERIODS = 3
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Angles in radians, speeds in m/s, times in s (from log start)."""
+
+    delta_psi: float
+    delta_psi_ci: tuple[float, float]
+    v_f: float
+    v_f_ci: tuple[float, float]
+    v_xf: float
+    v_yf: float
+    period: float
+    cycles: int
+    transient_end: float
+    a0: float | None
+    da: float | None
+    axis: float
+    axis_se: float
+    switch_delay: float
+    course: float
+    current: Current | None
+    switch_source: str
+    window: tuple[float, float]
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        deg = math.degrees
+        return {
+            "delta_psi_deg": deg(self.delta_psi),
+            "delta_psi_ci_deg": [deg(self.delta_psi_ci[0]), deg(self.delta_psi_ci[1])],
+            "v_f": self.v_f,
+            "v_f_ci": list(self.v_f_ci),
+            "v_xf": self.v_xf,
+            "v_yf": self.v_yf,
+            "period_s": self.period,
+            "cycles": self.cycles,
+            "transient_end_s": self.transient_end,
+            "a0": self.a0,
+            "da": self.da,
+            "switch_axis_deg": deg(self.axis),
+            "current": None if self.current is None else {"n": self.current.n, "e": self.current.e},
+            "warnings": list(self.warnings),
+        }
+
+
+def _column(df: pd.DataFrame, name: str) -> np.ndarray | None:
+    return df[name].to_numpy(dtype=float) if name in df.columns else None
+
+
+def transient_end_index(periods: np.ndarray, resolution_s: float) -> int:
+    """First period from which every period stays within tolerance of the settled one.
+
+    Settled = median of the last half; tolerance = 4 robust sigmas of the last half's
+    scatter, but at least 1.5 sampling steps and 0.5 % of the period."""
+    last = periods[periods.size // 2:]
+    settled = float(np.median(last))
+    mad = 1.4826 * float(np.median(np.abs(last - settled)))
+    tol = max(4 * mad, 1.5 * resolution_s, 0.005 * settled)
+    bad = np.nonzero(np.abs(periods - settled) > tol)[0]
+    return int(bad[-1]) + 1 if bad.size else 0
+
+
+def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None = None,
+              axis: float | None = None, level: float = 0.95) -> Calibration:
+    """Δψ, V_f (and their CIs), period and command levels from a spiral run under law (11)/(22).
+
+    `axis` [rad] is the switching axis σ if known; by default it is inferred from the headings
+    at the switches, with the switch delay solved for (see `spiral.switching_axis`)."""
+    warnings: list[str] = []
+    for need in ("x", "y", "psi"):
+        if need not in df.columns:
+            role = {"x": "position", "y": "position", "psi": "heading"}[need]
+            raise EstimationError(f"the log has no {role} ({need}); map it with --topic {role}=TOPIC or --column {need}=COLUMN")
+    sel = np.ones(len(df), bool)
+    if t_from is not None:
+        sel &= df.t.to_numpy() >= t_from
+    if t_to is not None:
+        sel &= df.t.to_numpy() <= t_to
+    d = df[sel]
+    if len(d) < 10:
+        raise TooLittleData(f"the window holds {len(d)} samples")
+    t = d.t.to_numpy(float)
+    x, y = d.x.to_numpy(float), d.y.to_numpy(float)
+    psi = d.psi.to_numpy(float)
+    okp = np.isfinite(psi)
+    psi_u = np.interp(t, t[okp], np.unwrap(psi[okp]))
+    a_p, a_s = _column(d, "a_p"), _column(d, "a_s")
+    if a_p is None:
+        warnings.append("no thruster commands logged: switching instants found from the yaw rate, a0 and da unknown")
+    sw = find_switches(t, psi_u, a_p)
+
+    # The current, from any phase where the command holds one value.
+    current = None
+    phases = constant_phases(t, a_p, a_s) if a_p is not None else []
+    if phases:
+        current = current_from_circles(t, x, y, psi_u, phases)
+    if sw.up.size < 2 or (sw.levels is None and sw.source == "commands"):
+        msg = "the log holds no spiral: the command never switches between two levels"
+        partial = {}
+        if current is not None:
+            partial["current"] = {"n": current.n, "e": current.e}
+            msg += f"; the circle drift gives a current of {100 * current.speed:.1f} cm/s"
+        raise TooLittleData(msg, partial)
+
+    # Only the part of the log under the switching law (e.g. after a nominal phase).
+    if sw.levels is not None and sw.levels.share < 0.98:
+        spiral = np.isin(np.round(a_p, 2), [round(sw.levels.lo, 2), round(sw.levels.hi, 2)])
+        warnings.append(f"only {100 * spiral.mean():.0f} % of the window is under the switching law; the rest is ignored")
+    up = sw.up
+    periods = np.diff(up)
+    if periods.size < MIN_PERIODS:
+        raise TooLittleData(f"only {periods.size} whole switching period(s) in the window; calibration needs {MIN_PERIODS}")
+    # A period that contains a nominal phase or a long gap is not a switching period.
+    median_p = float(np.median(periods))
+    bad_period = periods > 3 * median_p
+    resolution = float(np.median(np.diff(t)))
+    k0 = transient_end_index(periods[~bad_period] if np.any(bad_period) else periods, resolution)
+    # map k0 back when some periods were excluded
+    good_idx = np.nonzero(~bad_period)[0]
+    first = int(good_idx[min(k0, good_idx.size - 1)]) if good_idx.size else 0
+    if np.any(bad_period[first:]):
+        last_bad = first + int(np.nonzero(bad_period[first:])[0][-1]) + 1
+        warnings.append(f"{int(np.count_nonzero(bad_period))} irregular period(s) (gaps or other phases) skipped")
+        first = last_bad
+    bounds = up[first:]
+    n_periods = bounds.size - 1
+    if n_periods < MIN_PERIODS:
+        raise TooLittleData(f"only {n_periods} whole switching period(s) after the transient (which ends at "
+                            f"{up[first]:.1f} s); calibration needs {MIN_PERIODS}")
+    cent = segment_centroids(t, x, y, bounds)
+    if cent is None or cent.mid.size < MIN_PERIODS:
+        raise TooLittleData("too few periods with position coverage (GPS gaps); calibration needs 3")
+    if cent.mid.size < n_periods:
+        warnings.append(f"{n_periods - cent.mid.size} period(s) with less than 80 % position coverage dropped")
+    fx, fy = fit_drift(cent.mid, cent.x, cent.y)
+    cov_xy = slope_covariance(cent.mid, fx, fy)
+    vx, vy = fx.slope, fy.slope
+    if current is not None:
+        vx -= current.n
+        vy -= current.e
+        warnings.append(f"current {100 * current.speed:.1f} cm/s toward {math.degrees(math.atan2(current.e, current.n)) % 360:.0f}° "
+                        f"measured from {current.turns} turns at a constant command, and taken out of V_f and Δψ")
+    else:
+        warnings.append("a constant current adds to the measured drift and one trial cannot separate the two: V_f and "
+                        "Δψ include any current; log a constant-command phase (two turns or more) to measure it")
+    var_x = fx.se**2 + (current.se_n**2 if current else 0.0)
+    var_y = fy.se**2 + (current.se_e**2 if current else 0.0)
+    speed = math.hypot(vx, vy)
+    if speed == 0:
+        raise TooLittleData("the spiral does not drift at all")
+    course = math.atan2(vy, vx)
+
+    # The switching axis.
+    if axis is None:
+        ax = switching_axis(t, psi_u, Switches(sw.up[first:], sw.down[sw.down > bounds[0]], sw.source, sw.levels))
+        sigma, sigma_se, delay = ax.sigma, ax.sigma_se, ax.delay_s
+        if ax.spread > math.radians(20):
+            warnings.append(f"the headings at the up-switches spread by {math.degrees(ax.spread):.0f}°: the switching axis "
+                            "is not constant (a homing run?); Δψ is not well defined")
+    else:
+        sigma, sigma_se, delay = float(axis), 0.0, math.nan
+    dpsi = float(wrap(course - sigma))
+    var_course = (vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov_xy) / speed**4
+    var_speed = (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov_xy) / speed**2
+    q = float(student.ppf(0.5 + level / 2, max(min(fx.df, fy.df), 1)))
+    se_dpsi = math.sqrt(max(var_course, 0) + sigma_se**2)
+    se_v = math.sqrt(max(var_speed, 0))
+    if sw.source == "heading":
+        warnings.append("switch delay and axis from the yaw-rate response; a logged command would be more exact")
+    span = float(cent.mid[-1] - cent.mid[0])
+    lv = sw.levels
+    return Calibration(
+        delta_psi=dpsi,
+        delta_psi_ci=(dpsi - q * se_dpsi, dpsi + q * se_dpsi),
+        v_f=speed,
+        v_f_ci=(speed - q * se_v, speed + q * se_v),
+        v_xf=speed * math.cos(dpsi),
+        v_yf=speed * math.sin(dpsi),
+        period=float((bounds[-1] - bounds[0]) / n_periods),
+        cycles=int(cent.mid.size),
+        transient_end=float(bounds[0]),
+        a0=lv.a0 if lv else None,
+        da=lv.da if lv else None,
+        axis=float(sigma),
+        axis_se=float(sigma_se),
+        switch_delay=float(delay),
+        course=course,
+        current=current,
+        switch_source=sw.source,
+        window=(float(t[0]), float(t[-1])),
+        warnings=warnings + ([] if span > 0 else ["degenerate period timing"]),
+    )

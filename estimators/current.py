@@ -1,0 +1,101 @@
+"""Ocean current from circling under a constant command: the circle is closed in the water, so
+the ground-track centroid of each whole turn drifts with the current."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .regression import LineFit, fit_drift, segment_centroids
+
+
+@dataclass(frozen=True)
+class Current:
+    n: float
+    e: float
+    se_n: float
+    se_e: float
+    turns: int
+    span: tuple[float, float]
+    df: int = 1
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.n, self.e)
+
+    def ci(self, level: float = 0.95) -> tuple[tuple[float, float], tuple[float, float]]:
+        from scipy.stats import t as student
+
+        q = float(student.ppf(0.5 + level / 2, max(self.df, 1)))
+        return (self.n - q * self.se_n, self.n + q * self.se_n), (self.e - q * self.se_e, self.e + q * self.se_e)
+
+
+def constant_phases(t: np.ndarray, a_p: np.ndarray, a_s: np.ndarray | None, min_s: float = 30.0) -> list[tuple[int, int]]:
+    """Index ranges [i, j) where the port command holds one value (and starboard is off)."""
+    if a_p is None:
+        return []
+    a = np.round(a_p, 2)
+    ok = np.isfinite(a) & (a > 0)
+    if a_s is not None:
+        ok &= ~(np.abs(np.nan_to_num(a_s, nan=0.0)) > 0)
+    out = []
+    i = 0
+    n = a.size
+    while i < n:
+        if not ok[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and ok[j + 1] and a[j + 1] == a[i]:
+            j += 1
+        if t[j] - t[i] >= min_s:
+            out.append((i, j + 1))
+        i = j + 1
+    return out
+
+
+def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], settle_s: float = 15.0) -> Current | None:
+    """Fit the drift of per-turn centroids over every constant-command phase."""
+    mids, cx, cy, weights = [], [], [], []
+    spans = []
+    for i, j in phases:
+        tt, xx, yy, pp = t[i:j], x[i:j], y[i:j], psi_unwrapped[i:j]
+        keep = tt >= tt[0] + settle_s
+        tt, xx, yy, pp = tt[keep], xx[keep], yy[keep], pp[keep]
+        ok = np.isfinite(pp) & np.isfinite(xx) & np.isfinite(yy)
+        if np.count_nonzero(ok) < 10:
+            continue
+        tt, xx, yy, pp = tt[ok], xx[ok], yy[ok], pp[ok]
+        direction = 1.0 if pp[-1] >= pp[0] else -1.0
+        k0 = math.ceil(direction * pp[0] / (2 * math.pi))
+        k1 = math.floor(direction * pp[-1] / (2 * math.pi))
+        if k1 - k0 < 2:
+            continue
+        bounds = np.interp(direction * 2 * math.pi * np.arange(k0, k1 + 1), direction * pp, tt)
+        c = segment_centroids(tt, xx, yy, bounds)
+        if c is None:
+            continue
+        mids.extend(c.mid)
+        cx.extend(c.x)
+        cy.extend(c.y)
+        spans.append((float(bounds[0]), float(bounds[-1])))
+        weights.extend([len(phases)] * len(c.mid))
+    if len(mids) < 3:
+        return None
+    # one line per phase would be exact; a common slope with per-phase offsets is the same
+    # drift: fit it with phase dummies
+    fx, fy = fit_drift(np.asarray(mids), np.asarray(cx), np.asarray(cy), groups=_groups(mids, spans))
+    return Current(fx.slope, fy.slope, fx.se, fy.se, len(mids), (spans[0][0], spans[-1][1]), df=fx.df)
+
+
+def _groups(mids, spans) -> np.ndarray:
+    g = np.zeros(len(mids), dtype=int)
+    for k, (a, b) in enumerate(spans):
+        for i, m in enumerate(mids):
+            if a <= m <= b:
+                g[i] = k
+    return g
+
+
+__all__ = ["Current", "constant_phases", "current_from_circles", "LineFit"]

@@ -1,0 +1,214 @@
+"""Finding the switching structure of a logged spiral: command levels, switch instants, the
+switching axis, and whole periods. Shared by calibration and by the replay's controller
+inference. Works on canonical-table arrays (SI, radians)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from .errors import EstimationError
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def circular_mean(a: np.ndarray) -> tuple[float, float]:
+    """Mean angle and its standard error [rad] (from the mean resultant length)."""
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return math.nan, math.nan
+    c, s = np.mean(np.cos(a)), np.mean(np.sin(a))
+    R = min(math.hypot(c, s), 1.0)
+    spread = math.sqrt(max(-2 * math.log(R), 0.0)) if R > 0 else math.pi
+    return math.atan2(s, c), spread / math.sqrt(a.size)
+
+
+@dataclass(frozen=True)
+class Levels:
+    lo: float
+    hi: float
+    share: float  # fraction of samples at one of the two levels
+
+    @property
+    def a0(self) -> float:
+        return 0.5 * (self.hi + self.lo)
+
+    @property
+    def da(self) -> float:
+        return 0.5 * (self.hi - self.lo)
+
+
+def command_levels(a_p: np.ndarray) -> Levels | None:
+    """The two dominant command levels, or None when one level holds nearly all samples."""
+    a = np.round(a_p[np.isfinite(a_p)], 2)
+    if a.size == 0:
+        return None
+    vals, counts = np.unique(a, return_counts=True)
+    order = np.argsort(counts)[::-1]
+    if vals.size == 1 or counts[order[1]] < 0.02 * a.size:
+        return None
+    v1, v2 = vals[order[0]], vals[order[1]]
+    return Levels(float(min(v1, v2)), float(max(v1, v2)), float((counts[order[0]] + counts[order[1]]) / a.size))
+
+
+@dataclass(frozen=True)
+class Switches:
+    """Switch instants [s]: up (low -> high command) and down, with how they were found."""
+
+    up: np.ndarray
+    down: np.ndarray
+    source: str  # "commands" or "heading"
+    levels: Levels | None
+
+
+def switches_from_commands(t: np.ndarray, a_p: np.ndarray, levels: Levels) -> Switches:
+    lvl = np.full(a_p.shape, np.nan)
+    lvl[np.isclose(a_p, levels.lo, atol=0.01)] = -1.0
+    lvl[np.isclose(a_p, levels.hi, atol=0.01)] = 1.0
+    ok = np.isfinite(lvl)
+    tt, ll = t[ok], lvl[ok]
+    change = np.nonzero(np.diff(ll) != 0)[0] + 1
+    up = tt[change][ll[change] > 0]
+    down = tt[change][ll[change] < 0]
+    return Switches(up, down, "commands", levels)
+
+
+def yaw_rate(t: np.ndarray, psi: np.ndarray, window_s: float = 2.0) -> np.ndarray:
+    """Smoothed derivative of the unwrapped heading (Savitzky-Golay on a uniform grid)."""
+    ok = np.isfinite(psi)
+    tt, pp = t[ok], np.unwrap(psi[ok])
+    if tt.size < 7:
+        return np.full(t.shape, np.nan)
+    dt = float(np.median(np.diff(tt)))
+    grid = np.arange(tt[0], tt[-1], dt)
+    g = np.interp(grid, tt, pp)
+    win = max(5, int(round(window_s / dt)) | 1)
+    if win >= grid.size:
+        win = (grid.size - 1) | 1
+        if win < 5:
+            return np.full(t.shape, np.nan)
+    r = savgol_filter(g, win, 2, deriv=1, delta=dt)
+    return np.interp(t, grid, r, left=np.nan, right=np.nan)
+
+
+def switches_from_heading(t: np.ndarray, psi: np.ndarray) -> Switches:
+    """Without logged commands: the yaw rate has two levels; a switch is where it crosses their
+    midpoint (with hysteresis), lagging the command by the rate's response time."""
+    r = yaw_rate(t, psi, window_s=1.0)
+    ok = np.isfinite(r)
+    if np.count_nonzero(ok) < 20:
+        raise EstimationError("too few heading samples to find the switches")
+    rv = r[ok]
+    lo, hi = np.percentile(rv, 10), np.percentile(rv, 90)
+    for _ in range(20):  # two-means on the yaw rate
+        mid = 0.5 * (lo + hi)
+        a, b = rv[rv < mid], rv[rv >= mid]
+        if a.size == 0 or b.size == 0:
+            break
+        lo, hi = float(a.mean()), float(b.mean())
+    if hi - lo < 0.2 * max(abs(hi), abs(lo), 1e-9):
+        return Switches(np.zeros(0), np.zeros(0), "heading", None)
+    band = 0.25 * (hi - lo)
+    mid = 0.5 * (lo + hi)
+    state = 0
+    up, down = [], []
+    tt = t[ok]
+    for ti, ri in zip(tt, rv):
+        if ri > mid + band and state <= 0:
+            if state < 0:
+                up.append(ti)
+            state = 1
+        elif ri < mid - band and state >= 0:
+            if state > 0:
+                down.append(ti)
+            state = -1
+    # The rate crosses the midpoint about half way through its response: refine each
+    # instant to the midpoint crossing itself.
+    def refine(ts, rising):
+        out = []
+        for ti in ts:
+            i = np.searchsorted(tt, ti)
+            j = i
+            while j > 0 and ((rv[j - 1] > mid) if rising else (rv[j - 1] < mid)):
+                j -= 1
+            if 0 < j < tt.size:
+                r0, r1 = rv[j - 1], rv[j]
+                out.append(tt[j - 1] + (mid - r0) / (r1 - r0) * (tt[j] - tt[j - 1]) if r1 != r0 else tt[j])
+            else:
+                out.append(ti)
+        return np.asarray(out)
+
+    return Switches(refine(up, True), refine(down, False), "heading", None)
+
+
+def find_switches(t: np.ndarray, psi: np.ndarray, a_p: np.ndarray | None) -> Switches:
+    if a_p is not None and np.any(np.isfinite(a_p)):
+        levels = command_levels(a_p)
+        if levels is None:
+            return Switches(np.zeros(0), np.zeros(0), "commands", None)
+        return switches_from_commands(t, a_p, levels)
+    return switches_from_heading(t, psi)
+
+
+def heading_at(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray) -> np.ndarray:
+    return np.interp(when, t, psi_unwrapped, left=np.nan, right=np.nan)
+
+
+def trend_before(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray, gap_s: float = 0.4,
+                 span_s: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Heading and turn rate at each instant, extrapolated from the straight-line trend of the
+    heading over [when - gap - span, when - gap].
+
+    The trend ends before the command actually changed (at most gap_s before it was logged),
+    so its value at the logged instant is sigma + r * delay exactly: the heading's curvature
+    after the real switch, which would bias a plain reading, never enters."""
+    psi = np.full(when.shape, np.nan)
+    rate = np.full(when.shape, np.nan)
+    for k, w in enumerate(when):
+        sel = (t >= w - gap_s - span_s) & (t <= w - gap_s) & np.isfinite(psi_unwrapped)
+        if np.count_nonzero(sel) >= 4:
+            slope, icpt = np.polyfit(t[sel] - w, psi_unwrapped[sel], 1)
+            psi[k], rate[k] = icpt, slope
+    return psi, rate
+
+
+@dataclass(frozen=True)
+class Axis:
+    """Switching axis sigma [rad] with its standard error, and the switch delay [s]: the time
+    from the heading crossing sigma (or sigma + pi) to the logged switch."""
+
+    sigma: float
+    sigma_se: float
+    delay_s: float
+    spread: float  # circular spread of the headings at up-switches [rad]
+
+
+def switching_axis(t, psi_unwrapped, sw: Switches) -> Axis:
+    """sigma from the headings at the switches. A switch is logged a little after the heading
+    crossed the surface (controller sampling, logging clock, resampling): with the heading
+    read off its pre-switch trend (`trend_before`), the up-switches sit at sigma + r_lo * delay
+    and the down-switches at sigma + pi + r_hi * delay, r_lo and r_hi being the turn rates
+    before them; the two together give sigma and the delay."""
+    psi_up, rate_up = trend_before(t, psi_unwrapped, sw.up)
+    psi_dn, rate_dn = trend_before(t, psi_unwrapped, sw.down)
+    m_up, se_up = circular_mean(psi_up)
+    m_dn, se_dn = circular_mean(psi_dn)
+    spread_up = se_up * math.sqrt(max(np.count_nonzero(np.isfinite(psi_up)), 1))
+    if not math.isfinite(m_dn):
+        return Axis(m_up, se_up, 0.0, spread_up)
+    r_lo = float(np.nanmedian(rate_up))
+    r_hi = float(np.nanmedian(rate_dn))
+    gap = float(wrap(m_dn - math.pi - m_up))
+    delay = gap / (r_hi - r_lo) if np.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
+    if not -0.3 < delay < 1.0:
+        delay = 0.0
+    sigma = float(wrap(m_up - r_lo * delay)) if np.isfinite(r_lo) else m_up
+    # both means enter: se of sigma from se_up, se_dn through the two-equation solve
+    k = r_lo / (r_hi - r_lo) if np.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
+    se = math.sqrt(((1 + k) * se_up) ** 2 + (k * se_dn) ** 2)
+    return Axis(sigma, se, float(delay), spread_up)
