@@ -160,9 +160,9 @@ def heading_at(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray) -> np
 
 
 def trend_before(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray, gap_s: float = 0.4,
-                 span_s: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """Heading and turn rate at each instant, extrapolated from the straight-line trend of the
-    heading over [when - gap - span, when - gap].
+                 span_s: float = 1.5, degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Heading and turn rate at each instant, extrapolated from the heading's straight-line
+    trend over [when - gap - span, when - gap].
 
     The trend ends before the command actually changed (at most gap_s before it was logged),
     so its value at the logged instant is sigma + r * delay exactly: the heading's curvature
@@ -171,9 +171,9 @@ def trend_before(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray, gap
     rate = np.full(when.shape, np.nan)
     for k, w in enumerate(when):
         sel = (t >= w - gap_s - span_s) & (t <= w - gap_s) & np.isfinite(psi_unwrapped)
-        if np.count_nonzero(sel) >= 4:
-            slope, icpt = np.polyfit(t[sel] - w, psi_unwrapped[sel], 1)
-            psi[k], rate[k] = icpt, slope
+        if np.count_nonzero(sel) >= degree + 3:
+            coef = np.polyfit(t[sel] - w, psi_unwrapped[sel], degree)
+            psi[k], rate[k] = coef[-1], coef[-2]
     return psi, rate
 
 

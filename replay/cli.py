@@ -259,6 +259,134 @@ def ingest(log_paths, topics, columns, heading_units, time_units, origin, utm_zo
     click.echo(f"wrote {out}: {len(df)} rows over {df.t.iloc[-1]:.1f} s, columns {' '.join(df.columns)}")
 
 
+def _estimate(fn, *args, **kwargs):
+    """Run an estimator, turning its errors into ours (exit codes 2 and 3)."""
+    from estimators.errors import EstimationError, TooLittleData
+
+    from .errors import InsufficientDataError
+
+    try:
+        return fn(*args, **kwargs)
+    except EstimationError as exc:
+        raise BadInputError(str(exc)) from None
+    except TooLittleData as exc:
+        err = InsufficientDataError(str(exc))
+        err.partial = exc.partial
+        raise err from None
+    except ArithmeticError as exc:
+        raise InsufficientDataError(f"the estimate failed: {exc}") from None
+
+
+@cli.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
+@log_options
+@click.option("--from", "t_from", type=float, default=None, help="Start of the window [s from log start].")
+@click.option("--to", "t_to", type=float, default=None, help="End of the window [s from log start].")
+@click.option("--axis", "axis_deg", type=float, default=None,
+              help="The switching axis σ [deg] if known (0 for law 11); inferred from the switches otherwise.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, t_from, t_to, axis_deg,
+              as_json):
+    """Δψ and V_f (95 % CI) from a recorded spiral under law (11) or (22): the Δψ to load onboard."""
+    from estimators.calibrate import calibrate as run_calibration
+
+    from .errors import InsufficientDataError
+    from .logs import open_log
+
+    ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
+    res = open_log(list(log_paths), ov)
+    if t_from is not None and t_to is not None and t_to <= t_from:
+        raise BadInputError(f"--from {t_from} / --to {t_to}: the window is empty")
+    try:
+        cal = _estimate(run_calibration, res.table, t_from, t_to,
+                        axis=math.radians(axis_deg) if axis_deg is not None else None)
+    except InsufficientDataError as exc:
+        partial = getattr(exc, "partial", {})
+        if as_json and partial:
+            keys = ("delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
+                    "transient_end_s", "a0", "da", "switch_axis_deg")
+            click.echo(json.dumps({**{k: None for k in keys}, "current": partial.get("current"), "warnings": [str(exc)]}))
+        raise
+    if as_json:
+        click.echo(json.dumps(cal.to_json(), indent=2))
+        return
+    j = cal.to_json()
+    lines = [
+        f"Δψ = {j['delta_psi_deg']:.2f}°  (95 % CI {j['delta_psi_ci_deg'][0]:.2f} … {j['delta_psi_ci_deg'][1]:.2f}°)   "
+        f"← load this onboard",
+        f"V_f = {100 * cal.v_f:.2f} cm/s  (95 % CI {100 * cal.v_f_ci[0]:.2f} … {100 * cal.v_f_ci[1]:.2f})   "
+        f"V_xf = {100 * cal.v_xf:.2f}, V_yf = {100 * cal.v_yf:.2f} cm/s (axis frame)",
+        f"period T = {cal.period:.2f} s over {cal.cycles} whole periods; transient ended at {cal.transient_end:.1f} s",
+        f"commands a0 = {cal.a0 if cal.a0 is not None else '?'}, Δa = {cal.da if cal.da is not None else '?'}; switching axis "
+        f"σ = {math.degrees(cal.axis):.2f}° ± {math.degrees(cal.axis_se):.2f}°"
+        + (f", switch delay {cal.switch_delay:.2f} s" if math.isfinite(cal.switch_delay) else " (given)"),
+        f"window {cal.window[0]:.1f} … {cal.window[1]:.1f} s; switches from the {cal.switch_source}",
+    ]
+    if cal.current is not None:
+        lines.append(f"current {100 * cal.current.n:.2f} N, {100 * cal.current.e:.2f} E cm/s (from {cal.current.turns} turns)")
+    for w in cal.warnings:
+        lines.append(f"note: {w}")
+    click.echo("\n".join(lines))
+
+
+@cli.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
+@log_options
+@click.option("--fix", "fix", default="K=0.0036", show_default=True, metavar="NAME=VALUE",
+              help="The one known parameter that fixes the scale.")
+@click.option("--from", "t_from", type=float, default=None, help="Start of the window [s].")
+@click.option("--to", "t_to", type=float, default=None, help="End of the window [s].")
+@click.option("--segment", type=float, default=120.0, show_default=True, help="Re-simulation segment length [s].")
+@click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the model as JSON.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, fix, t_from, t_to, segment,
+        output, as_json):
+    """Fit the vehicle's model and the current to a log (equation error, then output error)."""
+    from estimators.fit import fit as run_fit
+
+    from .io_util import atomic_path, check_output
+    from .logs import open_log
+
+    name, sep, value = fix.partition("=")
+    try:
+        fix_map = {name.strip(): float(value)}
+    except ValueError:
+        fix_map = {}
+    if not sep or not fix_map or not all(math.isfinite(v) and v != 0 for v in fix_map.values()):
+        raise BadInputError(f"--fix: expected NAME=VALUE like K=0.0036, got {fix!r}")
+    out = check_output(output, (".json",))[0] if output else None
+    if not segment > 10:
+        raise BadInputError(f"--segment: must be longer than 10 s, got {segment}")
+    ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
+    res = open_log(list(log_paths), ov)
+    f = _estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to)
+    if out is not None:
+        with atomic_path(out) as tmp:
+            tmp.write_text(json.dumps({"params": f.params.to_dict(), "fit": f.to_json()}, indent=2) + "\n")
+    if as_json:
+        click.echo(json.dumps(f.to_json(), indent=2))
+        return
+    lines = [f"model (scale fixed by {', '.join(f'{k}={v:g}' for k, v in f.scale_fixed_by.items())}; only ratios are "
+             "identifiable from motion):"]
+    for k, v in f.params.to_dict().items():
+        lines.append(f"  {k:<5} {v:12.5g}  ± {f.param_stderr.get(k, 0):.3g}")
+    (cn_lo, cn_hi), (ce_lo, ce_hi) = f.current_ci
+    lines.append(f"current {100 * f.current[0]:.2f} N [{100 * cn_lo:.2f}, {100 * cn_hi:.2f}], "
+                 f"{100 * f.current[1]:.2f} E [{100 * ce_lo:.2f}, {100 * ce_hi:.2f}] cm/s; command delay {f.command_delay:.2f} s")
+    if f.limit_cycle:
+        lc = f.limit_cycle
+        lines.append(f"limit cycle at a0={lc['a0']:g}, Δa={lc['da']:g}: Δψ = {lc['delta_psi_deg']:.2f}°, "
+                     f"V_f = {100 * lc['v_f']:.2f} cm/s, T = {lc['period_s']:.2f} s")
+    if f.turning_radius:
+        lines.append(f"turning radius {f.turning_radius:.2f} m")
+    lines.append("NRMSE " + ", ".join(f"{k} {v:.4f}" for k, v in f.nrmse.items()) + f" over {f.segments} segments")
+    for w in f.warnings:
+        lines.append(f"note: {w}")
+    if out is not None:
+        lines.append(f"wrote {out}")
+    click.echo("\n".join(lines))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the click group and map errors to exit codes."""
     verbose = any(a in ("-v", "--verbose") or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in (argv or sys.argv[1:]))
