@@ -179,6 +179,11 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         if ax.spread > math.radians(20):
             warnings.append(f"the headings at the up-switches spread by {math.degrees(ax.spread):.0f}°: the switching axis "
                             "is not constant (a homing run?); Δψ is not well defined")
+        if sw.source == "heading":
+            # The yaw rate's response to a command differs between rising and falling, so the
+            # delay is not quite the same at both switches: allow 0.15 s of difference.
+            mean_rate = 2 * math.pi / float(np.median(np.diff(bounds)))
+            sigma_se = math.hypot(sigma_se, mean_rate * 0.15)
     else:
         sigma, sigma_se, delay = float(axis), 0.0, math.nan
     dpsi = float(wrap(course - sigma))

@@ -11,6 +11,7 @@ Only ratios are identifiable from motion: one parameter (K by default) fixes the
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -26,7 +27,7 @@ from .errors import EstimationError, TooLittleData
 from .spiral import command_levels, wrap
 
 # Free parameters of the output-error step, as logs of their magnitudes.
-FREE = ("L", "m_u", "m_v", "m_r", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr")
+FREE = ("m_u", "m_v", "m_r", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr")
 SIGNS = {"X_u": -1, "X_uu": -1, "Y_v": -1, "Y_vv": -1, "N_r": -1, "N_rr": -1}
 FLOOR = {"X_u": 1e-4, "Y_v": 1e-3, "N_r": 1e-4, "X_uu": 1e-3, "Y_vv": 1e-3, "N_rr": 1e-4}
 
@@ -51,7 +52,7 @@ class Fit:
         return {
             "params": self.params.to_dict(),
             "param_stderr": self.param_stderr,
-            "scale_fixed_by": self.scale_fixed_by,
+            "scale_fixed_by": self.scale_fixed_by,  # and L, the arm, is held as geometry
             "current": {"n": self.current[0], "e": self.current[1]},
             "current_ci": {"n": list(self.current_ci[0]), "e": list(self.current_ci[1])},
             "limit_cycle": self.limit_cycle,
@@ -154,8 +155,8 @@ def equation_error(p: Prepared, K: float) -> VehicleParams:
 class _Problem:
     """Residuals of the output-error fit over segments, simulated in one parallel batch."""
 
-    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float):
-        self.p, self.K = p, K
+    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float = MEDUSA.L):
+        self.p, self.K, self.arm = p, K, arm
         n_seg = int((p.t[-1] - p.t[0]) // segment_s)
         if n_seg < 1:
             n_seg, segment_s = 1, float(p.t[-1] - p.t[0])
@@ -181,7 +182,7 @@ class _Problem:
     def unpack(self, th: np.ndarray) -> tuple[VehicleParams, tuple[float, float], float]:
         vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in zip(FREE, th[:len(FREE)])}
         g = len(FREE)
-        return VehicleParams(K=self.K, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
+        return VehicleParams(K=self.K, L=self.arm, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
 
     def scenarios(self, th: np.ndarray) -> list[Scenario]:
         params, cur, delay = self.unpack(th)
@@ -253,8 +254,13 @@ def _initial_current(df, p: Prepared) -> tuple[float, float]:
 
 
 def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float = 120.0, burn_s: float = 3.0,
-        t_from=None, t_to=None, initial: VehicleParams | None = None) -> Fit:
-    """Fit VehicleParams, a constant current (V_N, V_E) and the command delay to a log."""
+        t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float = MEDUSA.L) -> Fit:
+    """Fit VehicleParams, a constant current (V_N, V_E) and the command delay to a log.
+
+    The thruster arm L [m] is geometry and is held at `arm`: with K fixed, L scales the
+    torque, and (6) is all but unchanged when L, m_r, N_r and N_rr scale together (only the
+    small m_uv u v term tells them apart), so freeing L only lets the fit wander along that
+    valley. A wrong L is absorbed by m_r, N_r, N_rr with nearly the same trajectories."""
     fix = dict(fix or {"K": MEDUSA.K})
     if len(fix) != 1:
         raise EstimationError("fix exactly one parameter to set the scale, e.g. K=0.0036")
@@ -270,16 +276,16 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     levels = command_levels(p.a_p[p.a_s == 0]) if np.any(p.a_s == 0) else None
     if levels is None and np.ptp(p.a_p) == 0:
         warnings.append("the command never changes: only a turning circle is excited, the fit is poorly determined")
-    prob = _Problem(p, K, segment_s, burn_s)
-    candidates = [initial or MEDUSA]
+    prob = _Problem(p, K, segment_s, burn_s, arm)
+    candidates = [dataclasses.replace(initial or MEDUSA, L=arm)]
     try:
-        candidates.append(equation_error(p, K))
+        candidates.append(dataclasses.replace(equation_error(p, K), L=arm))
     except (ArithmeticError, ValueError) as exc:
         warnings.append(f"equation-error step failed ({exc}); started from MEDUSA's parameters")
 
     # Short segments first: the turning geometry alone, a wide basin; then long ones, where
     # the slow drift (and so the current and the limit cycle) is resolved.
-    short = _Problem(p, K, min(20.0, segment_s), burn_s)
+    short = _Problem(p, K, min(20.0, segment_s), burn_s, arm)
     starts = [short.theta0(c, cur0) for c in candidates]
     costs = [float(np.sum(short.fun(th) ** 2)) for th in starts]
     th0 = starts[int(np.argmin(costs))]
@@ -319,6 +325,7 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
             stderr = {k: v * (scale if k != "L" else 1.0) for k, v in stderr.items()}
         stderr["K"] = 0.0
     stderr[fix_name] = 0.0
+    stderr["L"] = 0.0
     from scipy.stats import t as student
 
     q = float(student.ppf(0.975, max(m - n, 1)))

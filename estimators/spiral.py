@@ -44,16 +44,28 @@ class Levels:
 
 
 def command_levels(a_p: np.ndarray) -> Levels | None:
-    """The two dominant command levels, or None when one level holds nearly all samples."""
+    """The two command levels the law switches between: of the frequent levels, the pair with
+    the most transitions between them (a constant phase at a third level does not count).
+    None when the command never alternates."""
     a = np.round(a_p[np.isfinite(a_p)], 2)
     if a.size == 0:
         return None
     vals, counts = np.unique(a, return_counts=True)
-    order = np.argsort(counts)[::-1]
-    if vals.size == 1 or counts[order[1]] < 0.02 * a.size:
+    frequent = vals[counts >= 0.02 * a.size]
+    change = np.nonzero(np.diff(a) != 0)[0]
+    pairs: dict[tuple[float, float], int] = {}
+    for i in change:
+        p, q = a[i], a[i + 1]
+        if p in frequent and q in frequent:
+            key = (min(p, q), max(p, q))
+            pairs[key] = pairs.get(key, 0) + 1
+    if not pairs:
         return None
-    v1, v2 = vals[order[0]], vals[order[1]]
-    return Levels(float(min(v1, v2)), float(max(v1, v2)), float((counts[order[0]] + counts[order[1]]) / a.size))
+    (lo, hi), n = max(pairs.items(), key=lambda kv: kv[1])
+    if n < 3:
+        return None
+    share = float(np.count_nonzero((a == lo) | (a == hi)) / a.size)
+    return Levels(float(lo), float(hi), share)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,86 @@
+"""`auv-replay calibrate` and `fit` through the real entry point, on logs our simulator writes."""
+import json
+
+import pytest
+
+from sim import VehicleParams
+from tests.conftest import run_cli
+
+CAL_KEYS = {"delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
+            "transient_end_s", "a0", "da", "switch_axis_deg", "current", "warnings"}
+FIT_KEYS = {"params", "param_stderr", "scale_fixed_by", "current", "current_ci", "limit_cycle", "nrmse", "warnings"}
+
+
+@pytest.fixture(scope="module")
+def trial(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cal") / "trial.mcap"
+    res = run_cli("simulate", "--law", "direction", "--a0", "45", "--da", "15", "--duration", "600", "-o", path)
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+def test_calibrate_json_has_exactly_the_documented_keys(trial):
+    res = run_cli("calibrate", trial, "--json")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert set(out) == CAL_KEYS
+    assert -66.0 < out["delta_psi_deg"] < -63.0 and out["a0"] == 45 and out["da"] == 15
+    lo, hi = out["delta_psi_ci_deg"]
+    assert lo < out["delta_psi_deg"] < hi
+
+
+def test_calibrate_summary_says_what_to_load(trial):
+    res = run_cli("calibrate", trial)
+    assert res.returncode == 0 and "load this onboard" in res.stdout and "whole periods" in res.stdout
+
+
+def test_too_short_a_window_exits_3(trial):
+    res = run_cli("calibrate", trial, "--to", "60")
+    assert res.returncode == 3 and "calibration needs 3" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_an_empty_window_is_bad_input(trial):
+    res = run_cli("calibrate", trial, "--from", "100", "--to", "50")
+    assert res.returncode == 2 and "--from" in res.stderr
+
+
+def test_a_constant_command_log_reports_the_current_and_exits_3(tmp_path):
+    path = tmp_path / "circle.mcap"
+    assert run_cli("simulate", "--law", "constant", "--a0", "45", "--current", "0,0.01", "--duration", "300",
+                   "-o", path).returncode == 0
+    res = run_cli("calibrate", path, "--json")
+    assert res.returncode == 3 and "no spiral" in res.stderr
+    out = json.loads(res.stdout)
+    assert set(out) == CAL_KEYS and out["delta_psi_deg"] is None and abs(out["current"]["e"] - 0.01) < 0.004
+
+
+def test_fit_writes_a_model_the_simulator_loads(tmp_path):
+    log = tmp_path / "homing.mcap"
+    assert run_cli("simulate", "--target", "0,0", "--start", "-20,20,0", "--duration", "1800", "-o", log).returncode == 0
+    model = tmp_path / "model.json"
+    res = run_cli("fit", log, "--json", "-o", model)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert set(out) == FIT_KEYS and out["scale_fixed_by"] == {"K": 0.0036}
+    params = VehicleParams.load(model)
+    import math
+
+    from sim import MEDUSA, limit_cycle
+
+    truth = limit_cycle(MEDUSA, 66, 33)  # the log's vehicle is MEDUSA
+    assert params.K == 0.0036 and abs(out["limit_cycle"]["delta_psi_deg"] - math.degrees(truth.delta_psi)) < 2.0
+    assert abs(out["limit_cycle"]["v_f"] / truth.v_f - 1) < 0.04
+    again = run_cli("simulate", "--vehicle", model, "--target", "0,0", "--duration", "60", "-o", tmp_path / "r.csv")
+    assert again.returncode == 0, again.stderr
+
+
+def test_fit_without_commands_names_the_role(tmp_path):
+    path = tmp_path / "nav.csv"
+    path.write_text("t,x,y,psi\n" + "\n".join(f"{i * 0.1},{i * 0.01},0,0" for i in range(3000)))
+    res = run_cli("fit", path)
+    assert res.returncode == 2 and "thruster commands" in res.stderr and "--topic" in res.stderr
+
+
+def test_bad_fix_option(trial):
+    res = run_cli("fit", trial, "--fix", "K")
+    assert res.returncode == 2 and "--fix" in res.stderr

@@ -1,0 +1,136 @@
+"""Calibration and model fit on synthetic logs from our own simulator and sensor models;
+the truth is the noiseless model's limit cycle (the paper's averaging on the model)."""
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from estimators.calibrate import calibrate
+from estimators.errors import EstimationError, TooLittleData
+from estimators.fit import fit
+from sim import MEDUSA, PARAM_NAMES, ConstantLaw, DirectionLaw, HomingLaw, Mission, limit_cycle, simulate
+from sim.sensors import SensorConfig, sense
+
+
+def as_logged(truth, cfg=SensorConfig(), seed=0):
+    """The canonical table ingest makes of a sensor log: compass timeline, GPS interpolated,
+    commands held (as tests/test_logs_* check the real ingest does)."""
+    s = sense(truth, cfg, seed=seed)
+    c, g, k = s["compass"], s["gps"], s["commands"]
+    i = np.clip(np.searchsorted(k.t, c.t, side="right") - 1, 0, None)
+    return pd.DataFrame({"t": c.t, "x": np.interp(c.t, g.t, g.x), "y": np.interp(c.t, g.t, g.y), "psi": c.psi,
+                         "a_p": k.a_p.to_numpy()[i], "a_s": k.a_s.to_numpy()[i]})
+
+
+@pytest.fixture(scope="module")
+def truth_10hz():
+    return limit_cycle(MEDUSA, 45, 15, controller_rate=10.0)
+
+
+def test_calibration_meets_the_accuracy_target(truth_10hz):
+    run = simulate(MEDUSA, DirectionLaw(45, 15), duration=600.0, output_rate=20.0)
+    cal = calibrate(as_logged(run, seed=11))
+    assert math.degrees(cal.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=1.5)
+    assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.03)
+    assert cal.a0 == 45 and cal.da == 15
+    assert cal.period == pytest.approx(truth_10hz.period, rel=0.01)
+    assert abs(math.degrees(cal.axis)) < 1.5  # law (11): sigma = 0
+    assert 0 < cal.transient_end < 60  # the speeds settle within about 10 s (paper, Figure 6)
+
+
+def test_confidence_intervals_cover_the_truth_in_at_least_90_percent(truth_10hz):
+    covered_dpsi = covered_vf = 0
+    n = 50
+    for seed in range(n):
+        run = simulate(MEDUSA, DirectionLaw(45, 15), start=(0, 0, 0.37 * seed), duration=600.0, output_rate=20.0)
+        cal = calibrate(as_logged(run, seed=seed))
+        covered_dpsi += cal.delta_psi_ci[0] <= truth_10hz.delta_psi <= cal.delta_psi_ci[1]
+        covered_vf += cal.v_f_ci[0] <= truth_10hz.v_f <= cal.v_f_ci[1]
+    assert covered_dpsi / n >= 0.9 and covered_vf / n >= 0.9
+
+
+def test_any_switching_axis_gives_the_same_offset(truth_10hz):
+    axis = math.radians(70)
+    run = simulate(MEDUSA, DirectionLaw(45, 15, axis), duration=600.0, output_rate=20.0)
+    cal = calibrate(as_logged(run, seed=2))
+    assert math.degrees(cal.axis - axis) == pytest.approx(0.0, abs=1.5)
+    assert math.degrees(cal.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=1.5)
+    given = calibrate(as_logged(run, seed=2), axis=axis)
+    assert given.axis == axis and math.degrees(given.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=0.5)
+
+
+def test_without_commands_the_switches_come_from_the_heading(truth_10hz):
+    run = simulate(MEDUSA, DirectionLaw(45, 15), duration=600.0, output_rate=20.0)
+    cal = calibrate(as_logged(run, seed=4).drop(columns=["a_p", "a_s"]))
+    assert cal.switch_source == "heading" and cal.a0 is None
+    # less exact than with commands (the rate's response lags the switch), and it says so
+    assert cal.delta_psi_ci[0] <= truth_10hz.delta_psi <= cal.delta_psi_ci[1]
+    assert math.degrees(cal.delta_psi_ci[1] - cal.delta_psi_ci[0]) < 12.0  # still well inside the 30 deg the law tolerates (Example 3)
+    assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.03)
+
+
+def test_a_current_is_measured_from_a_constant_phase_and_taken_out(truth_10hz):
+    current = (0.012, -0.008)
+    law = Mission(ConstantLaw(45.0), 200.0, DirectionLaw(45, 15))  # 200 s of circling first
+    run = simulate(MEDUSA, law, duration=800.0, current=current, output_rate=20.0)
+    log = as_logged(run, seed=5)
+    log["a_s"] = 0.0
+    cal = calibrate(log)
+    assert cal.current is not None
+    assert cal.current.n == pytest.approx(current[0], abs=0.003) and cal.current.e == pytest.approx(current[1], abs=0.003)
+    assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.05)
+    raw = calibrate(log, t_from=200.0)  # the spiral alone: the current is in the drift
+    assert raw.current is None and any("cannot separate" in w for w in raw.warnings)
+    assert abs(raw.v_f - truth_10hz.v_f) > 0.005
+
+
+def test_too_few_periods_is_too_little_data():
+    run = simulate(MEDUSA, DirectionLaw(45, 15), duration=600.0, output_rate=20.0)
+    with pytest.raises(TooLittleData, match="whole switching period"):
+        calibrate(as_logged(run), t_from=0, t_to=60)
+
+
+def test_a_log_without_a_spiral_still_reports_the_current():
+    run = simulate(MEDUSA, ConstantLaw(45.0), duration=400.0, current=(0.0, 0.01), output_rate=20.0)
+    with pytest.raises(TooLittleData, match="no spiral") as exc:
+        calibrate(as_logged(run, seed=1))
+    assert exc.value.partial["current"]["e"] == pytest.approx(0.01, abs=0.003)
+
+
+def test_missing_heading_names_the_role():
+    with pytest.raises(EstimationError, match="heading"):
+        calibrate(pd.DataFrame({"t": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 1.0]}))
+
+
+def test_fit_recovers_a_vehicle_that_is_not_medusa():
+    # Each parameter scaled by its own factor in [0.5, 2] (K fixes the scale and stays).
+    rng = np.random.default_rng(5)
+    true = MEDUSA.scaled(**{n: float(rng.uniform(0.5, 2.0)) for n in PARAM_NAMES if n != "K"})
+    lc_true = limit_cycle(true, 66, 33)
+    current = (0.0, 0.3 * lc_true.v_f)
+    run = simulate(true, HomingLaw(66, 33, math.radians(-90), (0.0, 0.0)), start=(-20.0, 20.0, 0.0), duration=1800.0,
+                   current=current, output_rate=20.0)
+    f = fit(as_logged(run, seed=3))
+    assert f.limit_cycle["delta_psi_deg"] == pytest.approx(math.degrees(lc_true.delta_psi), abs=2.0)
+    assert f.limit_cycle["v_f"] == pytest.approx(lc_true.v_f, rel=0.04)
+    assert f.current[0] == pytest.approx(current[0], abs=0.005) and f.current[1] == pytest.approx(current[1], abs=0.005)
+    assert f.scale_fixed_by == {"K": MEDUSA.K} and f.params.K == MEDUSA.K
+    assert set(f.nrmse) == {"x", "y", "psi"} and all(0 < v < 1 for v in f.nrmse.values())
+
+
+def test_fixing_another_parameter_rescales_everything_but_l():
+    run = simulate(MEDUSA, HomingLaw(66, 33, math.radians(-90), (0.0, 0.0)), start=(-20.0, 20.0, 0.0), duration=900.0,
+                   output_rate=20.0)
+    log = as_logged(run, seed=1)
+    by_k = fit(log)
+    by_mu = fit(log, fix={"m_u": 74.0})
+    ratio = by_mu.params.K / by_k.params.K
+    assert by_mu.params.m_u == pytest.approx(74.0)
+    assert by_mu.params.N_r / by_k.params.N_r == pytest.approx(ratio, rel=1e-6)
+    assert by_mu.params.L == pytest.approx(by_k.params.L, rel=1e-9)
+
+
+def test_fit_needs_commands():
+    with pytest.raises(EstimationError, match="thruster commands"):
+        fit(pd.DataFrame({"t": np.arange(200.0), "x": np.zeros(200), "y": np.zeros(200), "psi": np.zeros(200)}))
