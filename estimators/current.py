@@ -39,20 +39,12 @@ def constant_phases(t: np.ndarray, a_p: np.ndarray, a_s: np.ndarray | None, min_
     ok = np.isfinite(a) & (a > 0)
     if a_s is not None:
         ok &= ~(np.abs(np.nan_to_num(a_s, nan=0.0)) > 0)
-    out = []
-    i = 0
-    n = a.size
-    while i < n:
-        if not ok[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and ok[j + 1] and a[j + 1] == a[i]:
-            j += 1
-        if t[j] - t[i] >= min_s:
-            out.append((i, j + 1))
-        i = j + 1
-    return out
+    key = np.where(ok, a, np.nan)
+    # run-length encoding of the held value
+    change = np.r_[True, ~((key[1:] == key[:-1]) | (np.isnan(key[1:]) & np.isnan(key[:-1])))]
+    starts = np.nonzero(change)[0]
+    ends = np.r_[starts[1:], a.size]
+    return [(int(i), int(j)) for i, j in zip(starts, ends) if ok[i] and t[j - 1] - t[i] >= min_s]
 
 
 def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], settle_s: float = 15.0) -> Current | None:

@@ -18,34 +18,43 @@ class Centroids:
     coverage: np.ndarray
 
 
-def _time_average(t, v, a, b):
-    sel = (t >= a) & (t <= b)
-    ts, vs = t[sel], v[sel]
-    ok = np.isfinite(vs)
-    ts, vs = ts[ok], vs[ok]
-    if ts.size < 2:
-        return math.nan, 0.0
-    # include the interpolated end points so each period is weighted exactly
-    va, vb = np.interp([a, b], ts, vs)
-    ts = np.r_[a, ts, b]
-    vs = np.r_[va, vs, vb]
-    covered = float(np.sum(np.diff(ts)[np.diff(ts) < 5 * np.median(np.diff(ts)) + 1e-9])) / (b - a)
-    return float(np.trapezoid(vs, ts) / (b - a)), covered
+def _cumulative(t: np.ndarray, v: np.ndarray, max_step: float):
+    """Running trapezoid integral of v over its valid samples, and of the time they cover
+    (steps longer than max_step are gaps: neither integrated nor covered)."""
+    ok = np.isfinite(v)
+    ts, vs = t[ok], v[ok]
+    dt = np.diff(ts)
+    inside = dt <= max_step
+    area = np.r_[0.0, np.cumsum(np.where(inside, 0.5 * (vs[1:] + vs[:-1]) * dt, 0.0))]
+    covered = np.r_[0.0, np.cumsum(np.where(inside, dt, 0.0))]
+    return ts, area, covered
 
 
 def segment_centroids(t, x, y, bounds, min_coverage: float = 0.8) -> Centroids | None:
-    mids, cx, cy, cov = [], [], [], []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        mx, kx = _time_average(t, x, a, b)
-        my, ky = _time_average(t, y, a, b)
-        if math.isfinite(mx) and math.isfinite(my) and min(kx, ky) >= min_coverage:
-            mids.append(0.5 * (a + b))
-            cx.append(mx)
-            cy.append(my)
-            cov.append(min(kx, ky))
-    if not mids:
+    """Time-average position over each [bounds[k], bounds[k+1]], from running integrals."""
+    bounds = np.asarray(bounds, float)
+    if bounds.size < 2:
         return None
-    return Centroids(np.asarray(mids), np.asarray(cx), np.asarray(cy), np.asarray(cov))
+    step = float(np.median(np.diff(t))) * 5 + 1e-9
+    out, cover = [], []
+    for v in (x, y):
+        ts, area, covered = _cumulative(t, v, step)
+        if ts.size < 2:
+            return None
+        A = np.interp(bounds, ts, area)
+        C = np.interp(bounds, ts, covered)
+        span = np.diff(bounds)
+        out.append(np.diff(A) / np.where(span > 0, span, np.nan))
+        cover.append(np.diff(C) / np.where(span > 0, span, np.nan))
+    cov = np.minimum(cover[0], cover[1])
+    # interp clamps outside the data: an interval that leaves the data is not covered
+    inside = (bounds[:-1] >= max(np.nanmin(t[np.isfinite(x)]), np.nanmin(t[np.isfinite(y)]))) & \
+             (bounds[1:] <= min(np.nanmax(t[np.isfinite(x)]), np.nanmax(t[np.isfinite(y)])))
+    keep = inside & np.isfinite(out[0]) & np.isfinite(out[1]) & (cov >= min_coverage)
+    if not np.any(keep):
+        return None
+    mids = 0.5 * (bounds[:-1] + bounds[1:])
+    return Centroids(mids[keep], out[0][keep], out[1][keep], cov[keep])
 
 
 @dataclass(frozen=True)

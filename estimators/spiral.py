@@ -181,10 +181,13 @@ def trend_before(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray, gap
     after the real switch, which would bias a plain reading, never enters."""
     psi = np.full(when.shape, np.nan)
     rate = np.full(when.shape, np.nan)
+    lo = np.searchsorted(t, when - gap_s - span_s, side="left")
+    hi = np.searchsorted(t, when - gap_s, side="right")
     for k, w in enumerate(when):
-        sel = (t >= w - gap_s - span_s) & (t <= w - gap_s) & np.isfinite(psi_unwrapped)
-        if np.count_nonzero(sel) >= degree + 3:
-            coef = np.polyfit(t[sel] - w, psi_unwrapped[sel], degree)
+        tt, pp = t[lo[k]:hi[k]] - w, psi_unwrapped[lo[k]:hi[k]]
+        ok = np.isfinite(pp)
+        if np.count_nonzero(ok) >= degree + 3:
+            coef = np.polyfit(tt[ok], pp[ok], degree)
             psi[k], rate[k] = coef[-1], coef[-2]
     return psi, rate
 
