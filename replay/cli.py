@@ -387,6 +387,130 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
     click.echo("\n".join(lines))
 
 
+@cli.command()
+@click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
+@log_options
+@click.option("--target", "target_ll", default=None, metavar="LAT,LON", help="Homing target in degrees.")
+@click.option("--target-ned", default=None, metavar="N,E", help="Homing target in metres of the log's NED frame.")
+@click.option("--fault-at", type=float, default=None, help="Fault time [s from log start] if the log does not show it.")
+@click.option("--model", "model_file", default=None, type=click.Path(), help="Vehicle model JSON (from fit -o).")
+@click.option("--vehicle", "vehicle_name", default=None, type=click.Choice(["medusa"]),
+              help="Use Table 2's MEDUSA, unfitted.")
+@click.option("--radius", type=float, default=10.0, show_default=True, help="Arrival radius about the target [m].")
+@click.option("--what-if", "what_ifs", multiple=True, metavar="SPEC",
+              help="Another predicted run: dpsi=DEG, current=N,E or a0=PCT,da=PCT.")
+@click.option("--controller-rate", default="10", show_default=True, help="Onboard controller rate [Hz] or 'continuous'.")
+@click.option("--rmse-periods", type=int, default=3, show_default=True, help="Periods over which position RMSE is taken.")
+@click.option("--rrd", default=None, type=click.Path(dir_okay=False), help="Rerun recording to write (default LOG.rrd).")
+@click.option("--spawn", is_flag=True, help="Open a Rerun viewer.")
+@click.option("--connect", default=None, metavar="URL", help="Stream to a running viewer (rerun+http://...).")
+@click.option("--serve", is_flag=True, help="Serve a web viewer on localhost.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.pass_context
+def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, target_ll, target_ned,
+           fault_at, model_file, vehicle_name, radius, what_ifs, controller_rate, rmse_periods, rrd, spawn, connect,
+           serve, as_json):
+    """Replay an incident: what the vehicle did against what the model predicts, and why."""
+    import time
+
+    from .io_util import atomic_path, check_output
+    from .logs import open_log
+    from .pipeline import parse_what_if
+    from .pipeline import replay as run_replay
+
+    quiet = ctx.obj.get("quiet", False)
+    t_start = time.perf_counter()
+
+    def progress(msg: str) -> None:
+        if not quiet:
+            click.echo(f"auv-replay: [{time.perf_counter() - t_start:5.1f} s] {msg}", err=True)
+
+    if target_ll and target_ned:
+        raise BadInputError("--target and --target-ned: give one of them")
+    rate = _controller_rate(controller_rate)
+    if not radius > 0:
+        raise BadInputError(f"--radius: must be positive, got {radius}")
+    specs = [parse_what_if(w) for w in what_ifs]
+    params = None
+    source = "fit"
+    if model_file:
+        params = load_vehicle(model_file)
+        source = str(model_file)
+    elif vehicle_name:
+        params = load_vehicle(vehicle_name)
+        source = vehicle_name
+    tgt_ned = _floats(target_ned, 2, "--target-ned", "N,E in metres") if target_ned else None
+    tgt_ll = None
+    if target_ll:
+        from .logs.geo import parse_latlon
+
+        try:
+            tgt_ll = parse_latlon(target_ll, "--target")
+        except ValueError as exc:
+            raise BadInputError(str(exc)) from None
+    first = Path(log_paths[0])
+    rrd_path = Path(rrd) if rrd else (first.with_suffix(".rrd") if first.is_file() else first.parent / (first.name + ".rrd"))
+    check_output(rrd_path, (".rrd",))
+    progress(f"ingesting {', '.join(log_paths)}")
+    ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
+    res_log = open_log(list(log_paths), ov)
+    df = res_log.table
+    if res_log.recovery.damaged:
+        log.warning("damaged log: %s", df.attrs.get("recovery"))
+    if tgt_ll is not None:
+        org = df.attrs.get("origin")
+        if not org:
+            raise BadInputError("--target LAT,LON: the log has no geodetic origin to place it; pass --origin LAT,LON "
+                                "or use --target-ned N,E")
+        from .logs.geo import ned_from_geodetic
+        import numpy as np
+
+        n, e = ned_from_geodetic(np.array([tgt_ll[0]]), np.array([tgt_ll[1]]), (org["lat"], org["lon"]))
+        tgt_ned = (float(n[0]), float(e[0]))
+    if tgt_ned is None:
+        md_target = (df.attrs.get("metadata") or {}).get("target")
+        if isinstance(md_target, (list, tuple)) and len(md_target) == 2:
+            tgt_ned = (float(md_target[0]), float(md_target[1]))
+    res = run_replay(df, target_ned=tgt_ned, fault_at=fault_at, params=params, model_source=source, radius=radius,
+                     what_ifs=specs, controller_rate=rate, rmse_periods=rmse_periods, progress=progress)
+    progress(f"rendering to {rrd_path}")
+    from .render import close_recording, open_recording, render
+
+    with atomic_path(rrd_path) as tmp:
+        rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res)
+        render(res, rec)
+        close_recording(rec)
+    progress("done")
+    if as_json:
+        out = res.to_json()
+        out["rrd"] = str(rrd_path)
+        click.echo(json.dumps(out, indent=2, default=float))
+        return
+    lg, pr, ol = res.logged.metrics, res.predicted.metrics, res.open_loop.metrics
+    fmt = lambda v, unit="s": "never" if v is None else f"{v:.0f} {unit}"  # noqa: E731
+    lines = [
+        f"fault at {res.fault_s:.1f} s ({res.fault_source}); target N {res.target['n']:.1f}, E {res.target['e']:.1f} m",
+        f"onboard controller: a0 = {res.controller['a0']:g}, Δa = {res.controller['da']:g}, "
+        f"Δψ̂ = {res.controller['dpsi_deg']:.1f}°, {'continuous' if rate is None else f'{rate:g} Hz'}",
+        f"model: {source}" + (f", current {100 * res.current[0]:.1f} N {100 * res.current[1]:.1f} E cm/s" if any(res.current) else ""),
+        f"{'':<24}{'logged':>12}{'predicted':>12}{'open loop':>12}",
+        f"{'time to ' + format(radius, 'g') + ' m':<24}{fmt(lg.time_to_radius_s):>12}{fmt(pr.time_to_radius_s):>12}{fmt(ol.time_to_radius_s):>12}",
+        f"{'closest approach':<24}{lg.closest_approach_m:>10.1f} m{pr.closest_approach_m:>10.1f} m{ol.closest_approach_m:>10.1f} m",
+        f"{'final orbit radius':<24}{lg.final_radius_m:>10.1f} m{pr.final_radius_m:>10.1f} m{ol.final_radius_m:>10.1f} m",
+        f"{'last switch':<24}{fmt(lg.last_switch_s):>12}{fmt(pr.last_switch_s):>12}{fmt(ol.last_switch_s):>12}",
+        f"{'switches':<24}{lg.switches:>12}{pr.switches:>12}{ol.switches:>12}",
+        f"{'distance travelled':<24}{lg.distance_m:>10.0f} m{pr.distance_m:>10.0f} m{ol.distance_m:>10.0f} m",
+        f"position RMSE over the first {res.rmse_periods} periods: {res.position_rmse_m:.1f} m",
+    ]
+    for spec, run in zip(res.what_if_specs, res.what_if):
+        lines.append(f"{run.label}: time to radius {fmt(run.metrics.time_to_radius_s)}, "
+                     f"final radius {run.metrics.final_radius_m:.1f} m")
+    for e in res.explanations:
+        lines.append(f"why: {e}")
+    lines.append(f"wrote {rrd_path} (open it with: rerun {rrd_path})")
+    click.echo("\n".join(lines))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the click group and map errors to exit codes."""
     verbose = any(a in ("-v", "--verbose") or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in (argv or sys.argv[1:]))

@@ -1,0 +1,413 @@
+"""The post-incident replay as a pure function: canonical table in, `ReplayResult` out.
+
+ingest (done by the caller) -> phases -> the controller that ran onboard -> the model (given,
+MEDUSA, or fitted) -> re-simulation from the logged state at the fault, closed loop and open
+loop, plus what-ifs -> comparison and explanations. No file I/O here; numerics live in
+`sim` and `estimators`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.signal import savgol_filter
+
+from estimators.spiral import circular_mean, command_levels, trend_before, wrap
+
+from .errors import BadInputError, InsufficientDataError
+
+
+@dataclass(frozen=True)
+class Metrics:
+    time_to_radius_s: float | None
+    closest_approach_m: float
+    final_radius_m: float
+    last_switch_s: float | None
+    switches: int
+    distance_m: float
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Run:
+    """One trajectory from the fault on: t [s since fault], x y [m], psi, u v r, a_p a_s."""
+
+    label: str
+    table: pd.DataFrame
+    metrics: Metrics
+    switch_times: np.ndarray
+    color: tuple[int, int, int]
+
+
+@dataclass
+class ReplayResult:
+    fault_s: float
+    fault_source: str
+    target: dict
+    controller: dict
+    model: dict
+    params: object
+    current: tuple[float, float]
+    logged: Run
+    predicted: Run
+    open_loop: Run
+    what_if: list[Run]
+    what_if_specs: list[dict]
+    position_error: pd.DataFrame
+    position_rmse_m: float
+    rmse_periods: int
+    radius_m: float
+    explanations: list[str]
+    phases: list[tuple[float, str]]
+    start_utc_ns: int | None
+    log_table: pd.DataFrame = field(repr=False, default=None)
+
+    def to_json(self) -> dict:
+        return {
+            "fault_s": self.fault_s,
+            "target": self.target,
+            "controller": self.controller,
+            "model": self.model,
+            "logged": self.logged.metrics.to_json(),
+            "predicted": self.predicted.metrics.to_json(),
+            "open_loop": self.open_loop.metrics.to_json(),
+            "position_rmse_m": self.position_rmse_m,
+            "what_if": [{**spec, "label": run.label, **run.metrics.to_json()}
+                        for spec, run in zip(self.what_if_specs, self.what_if)],
+            "explanations": list(self.explanations),
+        }
+
+
+# --- phases ------------------------------------------------------------------------------
+
+def detect_fault(df: pd.DataFrame, min_hold_s: float = 20.0) -> float:
+    """The first time the starboard command drops to zero and stays there while port works."""
+    if "a_s" not in df.columns or "a_p" not in df.columns:
+        seen = ", ".join(c for c in df.columns if c != "t")
+        raise BadInputError(f"no fault found: the log has no {'starboard' if 'a_p' in df.columns else 'thruster'} "
+                            f"command to show it (columns seen: {seen}); pass --fault-at S")
+    t = df.t.to_numpy()
+    a_s = np.nan_to_num(df.a_s.to_numpy(), nan=0.0)
+    a_p = np.nan_to_num(df.a_p.to_numpy(), nan=0.0)
+    working = np.abs(a_s) > 0.5
+    if not np.any(working):
+        levels = command_levels(df.a_p.to_numpy())
+        what = (f"port switching between {levels.lo:g} and {levels.hi:g} % from the start" if levels
+                else f"port commands {np.unique(np.round(a_p, 1))[:6].tolist()}")
+        raise BadInputError(f"no fault found: the starboard command is zero throughout ({what}); "
+                            "pass --fault-at S (seconds from log start)")
+    last_on = int(np.nonzero(working)[0][-1])
+    if last_on + 1 >= t.size or t[-1] - t[last_on + 1] < min_hold_s or not np.any(a_p[last_on + 1:] > 0):
+        raise BadInputError("no fault found: the starboard thruster works until the end of the log; "
+                            "pass --fault-at S")
+    return float(t[last_on + 1])
+
+
+def _smooth(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
+    win = max(5, int(round(window_s / dt)) | 1)
+    if win >= v.size:
+        win = (v.size - 2) | 1
+    return savgol_filter(v, win, 2, deriv=deriv, delta=dt)
+
+
+def infer_onboard_dpsi(t, x, y, psi_u, a_p, target, levels, min_distance: float = 10.0) -> tuple[float, float, float]:
+    """Δψ̂ the homing law (24) used, from its switching instants: there
+    ψ + Δψ̂ − ψ_r(x, y) = nπ. The heading at each switch comes from its pre-switch trend and
+    the delay between crossing and logged switch is solved for as in the calibration."""
+    lvl = np.where(np.isclose(a_p, levels.hi, atol=0.01), 1.0, np.where(np.isclose(a_p, levels.lo, atol=0.01), -1.0, np.nan))
+    ok = np.isfinite(lvl)
+    tt, ll = t[ok], lvl[ok]
+    ch = np.nonzero(np.diff(ll) != 0)[0] + 1
+    up, dn = tt[ch][ll[ch] > 0], tt[ch][ll[ch] < 0]
+    # Near the target the bearing psi_r is at the mercy of position noise (and the law grazes
+    # its surface while it circles): use the switches made on the way in.
+    far = lambda w: np.hypot(np.interp(w, t, x) - target[0], np.interp(w, t, y) - target[1]) > min_distance  # noqa: E731
+    if np.count_nonzero(far(up)) + np.count_nonzero(far(dn)) >= 6:
+        up, dn = up[far(up)], dn[far(dn)]
+    if up.size + dn.size < 3:
+        raise InsufficientDataError(f"the homing phase has only {up.size + dn.size} switches; Δψ̂ needs 3")
+
+    def offsets(when):
+        ps, rate = trend_before(t, psi_u, when)
+        xr = np.interp(when, t, x)
+        yr = np.interp(when, t, y)
+        psi_r = np.arctan2(target[1] - yr, target[0] - xr)
+        return wrap(psi_r - ps), rate  # = Δψ̂ - r·delay (up), Δψ̂ + π - r·delay (down)
+
+    o_up, r_up = offsets(up)
+    o_dn, r_dn = offsets(dn)
+    m_up, se_up = circular_mean(o_up)
+    m_dn, se_dn = circular_mean(wrap(o_dn - math.pi))
+    if not math.isfinite(m_dn):
+        return m_up, se_up, 0.0
+    if not math.isfinite(m_up):
+        return m_dn, se_dn, 0.0
+    r_lo, r_hi = float(np.nanmedian(r_up)), float(np.nanmedian(r_dn))
+    gap = float(wrap(m_up - m_dn))  # = (r_hi - r_lo) * delay
+    delay = gap / (r_hi - r_lo) if abs(r_hi - r_lo) > 1e-3 else 0.0
+    if not -0.3 < delay < 1.0:
+        delay = 0.0
+    dpsi = float(wrap(m_up + r_lo * delay))
+    return dpsi, math.hypot(se_up, se_dn), delay
+
+
+# --- metrics -----------------------------------------------------------------------------
+
+def run_metrics(t, x, y, a_p, target, radius, switch_times, smooth_dt=None) -> Metrics:
+    d = np.hypot(x - target[0], y - target[1])
+    ok = np.isfinite(d)
+    inside = np.nonzero(ok & (d <= radius))[0]
+    tail = t >= t[-1] - min(120.0, 0.25 * (t[-1] - t[0]))
+    if smooth_dt:
+        # a noisy fix-to-fix path is longer than the real one: smooth over 3 s, step by 1 s
+        every = max(1, int(round(1.0 / smooth_dt)))
+        xs = _smooth(np.nan_to_num(x), smooth_dt, 3.0)[::every]
+        ys = _smooth(np.nan_to_num(y), smooth_dt, 3.0)[::every]
+    else:
+        xs, ys = x, y
+    step = np.hypot(np.diff(xs), np.diff(ys))
+    return Metrics(
+        time_to_radius_s=float(t[inside[0]]) if inside.size else None,
+        closest_approach_m=float(np.nanmin(d)),
+        final_radius_m=float(np.nanmean(d[tail & ok])),
+        last_switch_s=float(switch_times[-1]) if switch_times.size else None,
+        switches=int(switch_times.size),
+        distance_m=float(np.nansum(step)),
+    )
+
+
+def logged_switches(t, a_p) -> np.ndarray:
+    a = np.round(a_p, 2)
+    ok = np.isfinite(a)
+    tt, aa = t[ok], a[ok]
+    return tt[1:][np.diff(aa) != 0]
+
+
+# --- the pipeline ------------------------------------------------------------------------
+
+def parse_what_if(text: str) -> dict:
+    """'dpsi=-65' | 'current=0,0' | 'a0=50,da=25' -> a spec dict (degrees, m/s, %)."""
+    spec: dict = {}
+    s = text.strip()
+    try:
+        if s.startswith("current="):
+            n, e = (float(v) for v in s[len("current="):].split(","))
+            spec["current"] = [n, e]
+        else:
+            for part in s.split(","):
+                k, _, v = part.partition("=")
+                k = k.strip()
+                if k not in ("dpsi", "a0", "da"):
+                    raise ValueError
+                spec[k] = float(v)
+    except ValueError:
+        raise BadInputError(f"--what-if {text!r}: expected dpsi=DEG, current=N,E (m/s) or a0=PCT,da=PCT") from None
+    if not spec or not all(math.isfinite(v) for val in spec.values() for v in np.atleast_1d(val)):
+        raise BadInputError(f"--what-if {text!r}: expected dpsi=DEG, current=N,E (m/s) or a0=PCT,da=PCT")
+    return spec
+
+
+PALETTE = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (204, 121, 167), (213, 94, 0), (240, 228, 66)]
+
+
+def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at: float | None = None,
+           params=None, model_source: str = "fit", radius: float = 10.0, what_ifs: list[dict] | None = None,
+           controller_rate: float | None = 10.0, rmse_periods: int = 3, progress=lambda msg: None) -> ReplayResult:
+    """Replay an incident: see the module docstring. `params` is a VehicleParams or None (fit)."""
+    from estimators.errors import EstimationError, TooLittleData
+    from estimators.fit import fit as fit_model
+    from sim import MEDUSA, CommandLaw, HomingLaw, effective_switches, equilibrium, limit_cycle, simulate
+
+    for need in ("x", "y", "psi", "a_p"):
+        if need not in df.columns:
+            raise BadInputError(f"the log has no {need}; replay needs position, heading and thruster commands "
+                                f"(map them with --topic)")
+    if target_ned is None:
+        raise BadInputError("no target: give --target LAT,LON or --target-ned N,E (the log holds no auv_replay target)")
+    fault_source = "--fault-at"
+    if fault_at is None:
+        fault_at = detect_fault(df)
+        fault_source = "starboard command dropped to 0"
+    t = df.t.to_numpy(float)
+    if not t[0] <= fault_at < t[-1] - 30:
+        raise BadInputError(f"--fault-at {fault_at:g}: must lie within the log ({t[0]:.1f} … {t[-1]:.1f} s) "
+                            "and leave at least 30 s after it")
+    post = t >= fault_at
+    dt = float(np.median(np.diff(t)))
+    x, y = df.x.to_numpy(float), df.y.to_numpy(float)
+    psi = df.psi.to_numpy(float)
+    okp = np.isfinite(psi)
+    psi_u = np.interp(t, t[okp], np.unwrap(psi[okp]))
+    a_p = df.a_p.to_numpy(float)
+    a_s = df.a_s.to_numpy(float) if "a_s" in df.columns else np.zeros_like(a_p)
+    levels = command_levels(a_p[post])
+    if levels is None:
+        raise InsufficientDataError("after the fault the port command never switches: no homing law to replay")
+    progress(f"homing from {fault_at:.1f} s: a0 = {levels.a0:g}, Δa = {levels.da:g}")
+    dpsi_hat, dpsi_se, sw_delay = infer_onboard_dpsi(t[post], x[post], y[post], psi_u[post], a_p[post], target_ned, levels)
+
+    # The model.
+    fit_json: dict = {}
+    fit_res = None
+    current = (0.0, 0.0)
+    delay = 0.0
+    if params is None:
+        progress("fitting the vehicle's model to the log")
+        try:
+            fit_res = fit_model(df)
+        except (EstimationError, TooLittleData, ArithmeticError) as exc:
+            raise InsufficientDataError(f"the model fit failed: {exc}; give --model FILE.json or --vehicle medusa") from None
+        params = fit_res.params
+        current = fit_res.current
+        delay = fit_res.command_delay
+        fit_json = fit_res.to_json()
+        model_source = "fit"
+    else:
+        fit_json = {"params": params.to_dict(), "source": model_source}
+        # A given model still needs the current: fit it alone from the log's circling
+        from estimators.current import constant_phases, current_from_circles
+
+        phases = constant_phases(t[post], a_p[post], a_s[post])
+        c = current_from_circles(t[post], x[post], y[post], psi_u[post], phases) if phases else None
+        if c is not None:
+            current = (c.n, c.e)
+        fit_json["current"] = {"n": current[0], "e": current[1]}
+    try:
+        lc = limit_cycle(params, levels.a0, levels.da, controller_rate=controller_rate)
+        model_dpsi = lc.delta_psi
+        period = lc.period
+    except (ArithmeticError, ValueError):
+        lc, model_dpsi, period = None, math.nan, 2 * math.pi / max(equilibrium(params, levels.a0).r, 1e-3)
+
+    # State at the fault.
+    i0 = int(np.searchsorted(t, fault_at))
+    xs, ys = _smooth(np.nan_to_num(x), dt, 2.0), _smooth(np.nan_to_num(y), dt, 2.0)
+    ps = _smooth(psi_u, dt, 1.0)
+    if {"u", "v"} <= set(df.columns) and np.isfinite(df.u.iloc[i0]) and np.isfinite(df.v.iloc[i0]):
+        u0, v0 = float(df.u.iloc[i0]), float(df.v.iloc[i0])
+    else:
+        vn = _smooth(np.nan_to_num(x), dt, 2.0, 1)[i0] - current[0]
+        ve = _smooth(np.nan_to_num(y), dt, 2.0, 1)[i0] - current[1]
+        c, s = math.cos(ps[i0]), math.sin(ps[i0])
+        u0, v0 = c * vn + s * ve, -s * vn + c * ve
+    r0 = float(df.r.iloc[i0]) if "r" in df.columns and np.isfinite(df.r.iloc[i0]) else float(_smooth(psi_u, dt, 1.0, 1)[i0])
+    start = (float(xs[i0]), float(ys[i0]), float(ps[i0]))
+    duration = float(t[-1] - t[i0])
+
+    def run(label, law, cur, color, rate=controller_rate) -> Run:
+        tr = simulate(params, law, start=start, nu0=(u0, v0, r0), duration=duration, current=cur,
+                      controller_rate=rate, output_rate=1.0 / dt, t0=0.0)
+        if isinstance(law, CommandLaw):
+            sw = logged_switches(tr.t.to_numpy(), tr.a_p.to_numpy())
+        else:
+            sw = effective_switches(tr) if rate is None else np.asarray(tr.attrs["switch_events"]["t"])
+        m = run_metrics(tr.t.to_numpy(), tr.x.to_numpy(), tr.y.to_numpy(), tr.a_p.to_numpy(), target_ned, radius, sw)
+        return Run(label, tr, m, sw, color)
+
+    progress("re-simulating the homing: closed loop, open loop and what-ifs")
+    law = HomingLaw(levels.a0, levels.da, dpsi_hat, target_ned)
+    predicted = run("predicted (closed loop)", law, current, PALETTE[0])
+    cmd_t = t[post] - fault_at - delay
+    open_loop = run("predicted (logged commands)", CommandLaw(cmd_t, np.nan_to_num(a_p[post]), np.nan_to_num(a_s[post])),
+                    current, PALETTE[1], rate=None)
+    specs = [dict(s) for s in (what_ifs or [])]
+    if lc is not None and not any("dpsi" in s and len(s) == 1 for s in specs):
+        specs.append({"dpsi": math.degrees(model_dpsi), "auto": "the model's own Δψ"})
+    what_if_runs = []
+    for k, spec in enumerate(specs):
+        a0 = spec.get("a0", levels.a0)
+        da = spec.get("da", levels.da if "a0" not in spec else a0 / 2)
+        try:
+            wl = HomingLaw(a0, da, math.radians(spec["dpsi"]) if "dpsi" in spec else dpsi_hat, target_ned)
+        except ValueError as exc:
+            raise BadInputError(f"--what-if {spec}: {exc}") from None
+        cur = tuple(spec["current"]) if "current" in spec else current
+        label = spec.get("auto") and f"what if Δψ̂ = {spec['dpsi']:.1f}° ({spec['auto']})" or "what if " + ", ".join(
+            f"{k}={v}" for k, v in spec.items())
+        what_if_runs.append(run(label, wl, cur, PALETTE[(2 + k) % len(PALETTE)]))
+        spec.pop("auto", None)
+
+    # The log from the fault on, on the same clock.
+    lt = t[post] - fault_at
+    logged_tab = pd.DataFrame({"t": lt, "x": x[post], "y": y[post], "psi": psi_u[post], "a_p": a_p[post], "a_s": a_s[post]})
+    for c in ("u", "v", "r"):
+        if c in df.columns:
+            logged_tab[c] = df[c].to_numpy()[post]
+    sw_log = logged_switches(lt, a_p[post])
+    logged = Run("logged", logged_tab, run_metrics(lt, x[post], y[post], a_p[post], target_ned, radius, sw_log, smooth_dt=dt),
+                 sw_log, (250, 250, 250))
+    # Position error of the closed-loop prediction.
+    px = np.interp(lt, predicted.table.t, predicted.table.x)
+    py = np.interp(lt, predicted.table.t, predicted.table.y)
+    err = np.hypot(px - x[post], py - y[post])
+    window = lt <= rmse_periods * period
+    rmse = float(np.sqrt(np.nanmean(err[window] ** 2))) if np.any(window) else math.nan
+    position_error = pd.DataFrame({"t": lt, "error_m": err})
+
+    explanations = explain(current, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, controller_rate, logged,
+                           predicted, what_if_runs, params)
+    phases = [(0.0, f"fault: starboard thruster lost ({fault_source}); homing on port at a0 = {levels.a0:g} ± {levels.da:g} %")]
+    if logged.metrics.time_to_radius_s is not None:
+        phases.append((logged.metrics.time_to_radius_s, f"within {radius:g} m of the target"))
+    if logged.metrics.last_switch_s is not None:
+        phases.append((logged.metrics.last_switch_s, "last switch: the vehicle circles the target"))
+    tgt = {"n": target_ned[0], "e": target_ned[1], "lat": None, "lon": None}
+    origin = (df.attrs or {}).get("origin")
+    if origin:
+        import pymap3d
+
+        lat, lon, _ = pymap3d.ned2geodetic(target_ned[0], target_ned[1], 0.0, origin["lat"], origin["lon"], 0.0)
+        tgt["lat"], tgt["lon"] = float(lat), float(lon)
+    start_ns = (df.attrs or {}).get("start_utc_ns")
+    return ReplayResult(
+        fault_s=float(fault_at), fault_source=fault_source, target=tgt,
+        controller={"a0": levels.a0, "da": levels.da, "dpsi_deg": math.degrees(dpsi_hat), "rate_hz": controller_rate},
+        model=fit_json, params=params, current=current, logged=logged, predicted=predicted, open_loop=open_loop,
+        what_if=what_if_runs, what_if_specs=specs, position_error=position_error, position_rmse_m=rmse,
+        rmse_periods=rmse_periods, radius_m=radius, explanations=explanations, phases=phases,
+        start_utc_ns=None if start_ns is None else int(start_ns + fault_at * 1e9), log_table=df,
+    )
+
+
+def explain(current, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, rate, logged, predicted, what_ifs, params):
+    from sim import MEDUSA
+
+    out = []
+    speed = math.hypot(*current)
+    if fit_res is not None:
+        (n_lo, n_hi), (e_lo, e_hi) = fit_res.current_ci
+        significant = not (n_lo <= 0 <= n_hi and e_lo <= 0 <= e_hi)
+    else:
+        significant = speed > 0.005
+    if significant and speed > 0.003:
+        toward = math.degrees(math.atan2(current[1], current[0])) % 360
+        out.append(f"current estimated at {100 * speed:.1f} cm/s toward {toward:.0f}° (from {(toward + 180) % 360:.0f}°)")
+    if math.isfinite(model_dpsi):
+        off = math.degrees(wrap(dpsi_hat - model_dpsi))
+        if abs(off) > max(5.0, 2 * math.degrees(dpsi_se)):
+            cal = next((w for w in what_ifs if w.label.startswith("what if Δψ̂") and "model" in w.label), None)
+            line = (f"onboard Δψ̂ = {math.degrees(dpsi_hat):.1f}° is off by {off:+.1f}° from the calibrated "
+                    f"Δψ = {math.degrees(model_dpsi):.1f}° (a0 = {levels.a0:g}, Δa = {levels.da:g}, "
+                    f"{'continuous' if rate is None else f'{rate:g} Hz'})")
+            if cal is not None and cal.metrics.time_to_radius_s is not None and logged.metrics.time_to_radius_s is not None:
+                gain = logged.metrics.time_to_radius_s - cal.metrics.time_to_radius_s
+                line += f"; with it the vehicle would have arrived {gain:.0f} s {'sooner' if gain >= 0 else 'later'}"
+            out.append(line)
+    # A weak (or fouled) thruster: with K fixed, every mass and damping term comes out larger.
+    ratios = [getattr(params, k) / getattr(MEDUSA, k) for k in ("m_u", "X_uu", "Y_v", "N_rr")]
+    thrust = 1.0 / float(np.exp(np.mean(np.log(ratios))))
+    if thrust < 0.8 and fit_res is not None:
+        out.append(f"the port thruster gives about {100 * thrust:.0f} % of the data-sheet thrust for its command "
+                   "(the fitted masses and damping are uniformly larger with K fixed)")
+    lt, pt = logged.metrics.time_to_radius_s, predicted.metrics.time_to_radius_s
+    if lt is not None and pt is not None:
+        out.append(f"the model reaches the radius at {pt:.0f} s after the fault, the vehicle did at {lt:.0f} s")
+    elif lt is None and pt is not None:
+        out.append(f"the vehicle never came within the radius; the model predicts it at {pt:.0f} s")
+    elif lt is not None and pt is None:
+        out.append(f"the vehicle came within the radius at {lt:.0f} s; the model predicts it never does")
+    return out

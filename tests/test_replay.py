@@ -1,0 +1,135 @@
+"""The post-incident replay end to end, on incidents our simulator writes: the numbers, the
+Rerun recording (read back without a viewer) and bad input."""
+import json
+import math
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from tests.conftest import run_cli
+
+CURRENT_E = 0.02
+ONBOARD_DPSI = -90.0
+
+
+@pytest.fixture(scope="module")
+def incident(tmp_path_factory):
+    """MEDUSA transits toward the target, loses starboard at 60 s, and homes under a current."""
+    path = tmp_path_factory.mktemp("incident") / "incident.mcap"
+    res = run_cli("simulate", "--target", "0,0", "--start", "-60,40,0", "--fault-at", "60", "--dpsi", ONBOARD_DPSI,
+                  "--current", f"0,{CURRENT_E}", "--duration", "1500", "--seed", "4", "-o", path)
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+@pytest.fixture(scope="module")
+def replayed(incident):
+    rrd = incident.with_suffix(".rrd")
+    res = run_cli("replay", incident, "--json", "--what-if", "current=0,0", "--rrd", rrd)
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout), rrd, res.stderr
+
+
+def test_replay_json_has_the_documented_keys(replayed):
+    out, _, _ = replayed
+    assert {"fault_s", "target", "controller", "model", "logged", "predicted", "open_loop", "position_rmse_m",
+            "what_if", "explanations"} <= set(out)
+    for run in ("logged", "predicted", "open_loop"):
+        assert set(out[run]) == {"time_to_radius_s", "closest_approach_m", "final_radius_m", "last_switch_s",
+                                 "switches", "distance_m"}
+    assert set(out["target"]) == {"n", "e", "lat", "lon"} and set(out["controller"]) == {"a0", "da", "dpsi_deg", "rate_hz"}
+
+
+def test_the_fault_and_the_onboard_controller_are_found(replayed):
+    out, _, _ = replayed
+    assert out["fault_s"] == pytest.approx(60.0, abs=0.2)
+    assert out["controller"]["a0"] == 66 and out["controller"]["da"] == 33
+    assert out["controller"]["dpsi_deg"] == pytest.approx(ONBOARD_DPSI, abs=2.0)
+
+
+def test_the_fitted_model_predicts_the_homing(replayed):
+    out, _, _ = replayed
+    lg, pr = out["logged"], out["predicted"]
+    assert lg["time_to_radius_s"] is not None
+    assert pr["time_to_radius_s"] == pytest.approx(lg["time_to_radius_s"], rel=0.10)
+    assert pr["final_radius_m"] == pytest.approx(lg["final_radius_m"], rel=0.25)
+    cur = out["model"]["current"]
+    assert cur["n"] == pytest.approx(0.0, abs=0.005) and cur["e"] == pytest.approx(CURRENT_E, abs=0.005)
+
+
+def test_explanations_name_the_current_and_the_wrong_offset(replayed):
+    out, _, _ = replayed
+    import re
+
+    text = " ".join(out["explanations"])
+    toward = re.search(r"current estimated at [\d.]+ cm/s toward (\d+)°", text)
+    assert toward and abs(int(toward.group(1)) - 90) <= 15  # the current sets East
+    assert "off by" in text  # -90 deg onboard against about -49 deg for a0 = 66
+
+
+def test_what_ifs_are_extra_predicted_runs(replayed):
+    out, _, _ = replayed
+    labels = [w["label"] for w in out["what_if"]]
+    assert any("current" in lbl for lbl in labels) and any("model's own" in lbl for lbl in labels)
+    no_current = next(w for w in out["what_if"] if "current" in w)
+    assert no_current["time_to_radius_s"] <= out["predicted"]["time_to_radius_s"] * 1.05
+
+
+def rows(rrd, entity, component):
+    reader = RrdReader(str(rrd))
+    return sum(c.num_rows for c in reader.stream().filter(content=entity, components=component))
+
+
+def test_the_recording_holds_every_entity_with_its_rows(replayed, incident):
+    out, rrd, _ = replayed
+    from replay.logs import read_log
+
+    df = read_log(incident)
+    n_after = int(np.count_nonzero(df.t >= out["fault_s"]))
+    assert rows(rrd, "/map/logged/vehicle", "Points2D:positions") == n_after
+    assert rows(rrd, "/series/distance/logged", "Scalars:scalars") == n_after
+    n_pred = rows(rrd, "/map/predicted/vehicle", "Points2D:positions")
+    assert abs(n_pred - n_after) <= 2
+    for entity, comp in (("/map/open_loop/vehicle", "Points2D:positions"), ("/map/what_if/0/vehicle", "Points2D:positions"),
+                         ("/series/u/predicted", "Scalars:scalars"), ("/series/a_p/logged", "Scalars:scalars"),
+                         ("/series/a_s/open_loop", "Scalars:scalars"), ("/series/position_error/closed_loop", "Scalars:scalars")):
+        assert rows(rrd, entity, comp) > 0.9 * n_after, entity
+    assert rows(rrd, "/map/switches", "Points2D:positions") == 1  # one static batch of all switch points
+    assert rows(rrd, "/map/target", "Points2D:positions") == 1 and rows(rrd, "/map/radius", "LineStrips2D:strips") == 1
+    assert rows(rrd, "/map/current", "Arrows2D:vectors") == 1
+    assert rows(rrd, "/phases", "TextLog:text") >= 2
+
+
+def test_progress_goes_to_stderr_and_quiet_silences_it(replayed, incident, tmp_path):
+    _, _, stderr = replayed
+    assert "ingesting" in stderr and "fitting" in stderr and "rendering" in stderr
+    res = run_cli("-q", "replay", incident, "--vehicle", "medusa", "--rrd", tmp_path / "q.rrd")
+    assert res.returncode == 0 and res.stderr == "" and "why:" in res.stdout
+
+
+def test_a_log_without_a_fault_says_what_it_saw(tmp_path):
+    log = tmp_path / "spiral.mcap"
+    assert run_cli("simulate", "--target", "0,0", "--duration", "200", "-o", log).returncode == 0
+    res = run_cli("replay", log, "--rrd", tmp_path / "x.rrd")
+    assert res.returncode == 2 and "no fault found" in res.stderr and "--fault-at" in res.stderr
+    assert "33" in res.stderr and "99" in res.stderr  # what it saw: port switching between the two levels
+    assert not (tmp_path / "x.rrd").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--target", "north"], "--target"),
+    (["--target-ned", "1"], "--target-ned"),
+    (["--what-if", "speed=3"], "--what-if"),
+])
+def test_bad_replay_options(incident, tmp_path, args, message):
+    res = run_cli("replay", incident, *args, "--rrd", tmp_path / "x.rrd")
+    assert res.returncode == 2 and message in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.rrd").exists()
+
+
+def test_a_model_file_of_the_wrong_shape(incident, tmp_path):
+    model = tmp_path / "m.json"
+    model.write_text(json.dumps({"params": {"L": 0.25, "m_u": 37}}))
+    res = run_cli("replay", incident, "--model", model, "--rrd", tmp_path / "x.rrd")
+    assert res.returncode == 2 and "lacks parameter" in res.stderr and not (tmp_path / "x.rrd").exists()
