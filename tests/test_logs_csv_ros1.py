@@ -72,7 +72,7 @@ def test_unsorted_duplicate_and_empty_rows_are_fixed_and_counted(tmp_path):
     df = read_log(tmp_path / "d.csv")
     assert np.allclose(df.t, [0, 0.1, 0.2, 0.3, 0.5]) and np.allclose(df.x, [0, 1, 2, 3, 5])
     w = " ".join(df.attrs["warnings"])
-    assert "2 out-of-order or duplicate" in w and "1 sample(s) without a value" in w
+    assert "2 out-of-order or duplicate" in w and "1 row(s) with a time but no value" in w
 
 
 def test_gaps_are_kept_not_bridged(tmp_path):

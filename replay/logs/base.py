@@ -149,6 +149,7 @@ def assemble(
     heading_units_default: dict[str, str] | None = None,
     label: str = "",
     seen: str = "",
+    warn_empty: bool = True,
 ) -> pd.DataFrame:
     """Canonical table from decoded streams; `plan` says which stream feeds which role."""
     warnings = list(warnings or [])
@@ -253,7 +254,7 @@ def assemble(
         t, data, reordered, empty = clean_times(st.t_ns, st.data)
         if reordered:
             warnings.append(f"{st.source}: {reordered} out-of-order or duplicate timestamps sorted and dropped")
-        if empty and col not in ("a_p", "a_s"):
+        if empty and warn_empty and col not in ("a_p", "a_s"):
             warnings.append(f"{st.source}: {empty} sample(s) without a value dropped ({col})")
         if t.size:
             cleaned[col] = Stream(st.source, st.kind, t, data)

@@ -213,13 +213,17 @@ def read_csv(path: Path, overrides: Overrides):
         add("port", "command", ("a_p",), {"a_p": frame["a_p"]})
     if "a_s" in cols:
         add("starboard", "command", ("a_s",), {"a_s": frame["a_s"]})
+    values = np.column_stack([v for v in frame.values()]) if frame else np.zeros((t_ns.size, 0))
+    empty_rows = int(np.count_nonzero(~np.any(np.isfinite(values), axis=1))) if values.size else 0
+    if empty_rows:
+        warnings.append(f"{label}: {empty_rows} row(s) with a time but no value dropped")
     topics = [TopicInfo(c, f"csv column ({role})", int(np.count_nonzero(np.isfinite(frame[role]))) if role in frame
                         else int(t_ns.size), int(t_ns.min()) if t_ns.size else None, int(t_ns.max()) if t_ns.size else None,
                         [role]) for role, c in cols.items()]
     if t_ns.size == 0:
         raise BadInputError(f"{label}: no row with a readable time")
     out = assemble([path], "csv", streams, plan, overrides, warnings=warnings, label=label,
-                   heading_units_default=heading_units_default, seen=f"columns: {found_list}")
+                   heading_units_default=heading_units_default, seen=f"columns: {found_list}", warn_empty=False)
     out.attrs["time_units"] = t_units
     if not absolute:
         out.attrs["start_utc_ns"] = None
