@@ -313,8 +313,7 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     # Fix the scale by the chosen parameter (all but L scale together).
     scale = 1.0
     if fix_name != "K":
-        scale = fix_value / getattr(params, fix_name) * (1 if fix_name not in SIGNS else -1) * (-1 if fix_name in SIGNS else 1)
-        scale = abs(fix_value / getattr(params, fix_name))
+        scale = abs(fix_value / getattr(params, fix_name))  # damping may be given by magnitude
         params = params.scaled(**{k: scale for k in PARAM_NAMES if k != "L"})
         stderr = {k: v * (scale if k != "L" else 1.0) for k, v in stderr.items()}
         stderr["K"] = 0.0
