@@ -479,8 +479,16 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     with atomic_path(rrd_path) as tmp:
         rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res)
         render(res, rec)
-        close_recording(rec)
+        rec.flush()
     progress("done")
+    if serve:
+        click.echo("auv-replay: serving the web viewer on http://localhost:9090 (Ctrl-C to stop)", err=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    close_recording(rec)
     if as_json:
         out = res.to_json()
         out["rrd"] = str(rrd_path)

@@ -139,7 +139,9 @@ def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | Non
     elif connect:
         rec.connect_grpc(connect, default_blueprint=bp)
     elif serve:
-        rec.serve_grpc(default_blueprint=bp)
+        uri = rec.serve_grpc(default_blueprint=bp)
+        rr.serve_web_viewer(connect_to=uri, open_browser=False)
+        rec.served_uri = uri
     if rrd:
         rec.save(rrd, default_blueprint=bp)
     return rec
