@@ -244,6 +244,35 @@ class _Problem:
         return np.where(np.isfinite(J), J, 0.0)
 
 
+GROUPS = {"surge": ("m_u", "X_u", "X_uu"), "sway": ("m_v", "Y_v", "Y_vv"), "yaw": ("m_r", "N_r", "N_rr")}
+FACTORS = (0.5, 0.71, 1.0, 1.41, 2.0)
+
+
+def _grid_starts(short: "_Problem", candidates: list[VehicleParams], cur0, keep: int = 2) -> list[np.ndarray]:
+    """Starting points for the output error: each candidate with its surge, sway and yaw
+    parameter groups scaled by factors of 0.5 to 2 (125 variants, costed in one batch);
+    the `keep` cheapest. A vehicle far from MEDUSA otherwise lands in a wrong minimum."""
+    import itertools
+
+    thetas = []
+    for c in candidates:
+        base = short.theta0(c, cur0)
+        for fs in itertools.product(FACTORS, repeat=3):
+            th = base.copy()
+            for f, names in zip(fs, GROUPS.values()):
+                for n in names:
+                    th[FREE.index(n)] += math.log(f)
+            thetas.append(th)
+    costs = []
+    for i in range(0, len(thetas), 64):
+        outs = short.run(thetas[i:i + 64])
+        for out in outs:
+            r = short.residuals_from(out)
+            costs.append(float(np.sum(np.where(np.isfinite(r), r, 1e3) ** 2)))
+    order = np.argsort(costs)
+    return [thetas[i] for i in order[:keep]]
+
+
 def _initial_current(df, p: Prepared) -> tuple[float, float]:
     phases = constant_phases(p.t, p.a_p, p.a_s)
     if phases:
@@ -286,12 +315,14 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     # Short segments first: the turning geometry alone, a wide basin; then long ones, where
     # the slow drift (and so the current and the limit cycle) is resolved.
     short = _Problem(p, K, min(20.0, segment_s), burn_s, arm)
-    starts = [short.theta0(c, cur0) for c in candidates]
-    costs = [float(np.sum(short.fun(th) ** 2)) for th in starts]
-    th0 = starts[int(np.argmin(costs))]
+    starts = _grid_starts(short, candidates, cur0)
     try:
-        sol = least_squares(short.fun, th0, jac=short.jac, method="lm", max_nfev=40, ftol=1e-8, xtol=1e-8)
-        sol = least_squares(prob.fun, sol.x, jac=prob.jac, method="lm", max_nfev=60, ftol=1e-10, xtol=1e-10)
+        best = None
+        for th0 in starts:
+            s1 = least_squares(short.fun, th0, jac=short.jac, method="lm", max_nfev=30, ftol=1e-8, xtol=1e-8)
+            if best is None or s1.cost < best.cost:
+                best = s1
+        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=40, ftol=1e-10, xtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise ArithmeticError(f"the output-error optimiser failed: {exc}") from None
     params, cur, delay = prob.unpack(sol.x)
