@@ -103,7 +103,9 @@ def prepare(df: pd.DataFrame, current0=(0.0, 0.0), t_from=None, t_to=None) -> Pr
     if len(d) < 100:
         raise TooLittleData(f"only {len(d)} samples with position, heading and command; a fit needs a few minutes")
     t0 = d.t.to_numpy()
-    dt = float(np.median(np.diff(t0)))
+    # 10 Hz is enough for dynamics with time constants of a second or more (GPS is slower
+    # still); a faster log is resampled, which halves the work of a 20 Hz one.
+    dt = max(float(np.median(np.diff(t0))), 0.1)
     t = np.arange(t0[0], t0[-1], dt)
     interp = lambda c: np.interp(t, t0, d[c].to_numpy(float))  # noqa: E731
     held = lambda c: d[c].to_numpy(float)[np.clip(np.searchsorted(t0, t, side="right") - 1, 0, None)]  # noqa: E731
