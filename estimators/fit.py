@@ -343,19 +343,12 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         cov = np.full((n, n), np.inf)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     stderr = {name: abs(getattr(params, name)) * float(se[i]) for i, name in enumerate(FREE)}
-    # Fix the scale by the chosen parameter (all but L scale together).
-    scale = 1.0
-    if fix_name != "K":
-        scale = abs(fix_value / getattr(params, fix_name))  # damping may be given by magnitude
+    # Fix the scale by the chosen parameter (all but L scale together); K = 0.0036 is the fit's own.
+    scale = abs(fix_value / getattr(params, fix_name))  # damping may be given by magnitude
+    if scale != 1.0:
         params = params.scaled(**{k: scale for k in PARAM_NAMES if k != "L"})
-        stderr = {k: v * (scale if k != "L" else 1.0) for k, v in stderr.items()}
-        stderr["K"] = 0.0
-    else:
-        if fix_value != K:
-            scale = fix_value / K
-            params = params.scaled(**{k: scale for k in PARAM_NAMES if k != "L"})
-            stderr = {k: v * (scale if k != "L" else 1.0) for k, v in stderr.items()}
-        stderr["K"] = 0.0
+        stderr = {k: v * scale for k, v in stderr.items()}
+    stderr["K"] = 0.0
     stderr[fix_name] = 0.0
     stderr["L"] = 0.0
     from scipy.stats import t as student

@@ -212,18 +212,27 @@ def switching_axis(t, psi_unwrapped, sw: Switches) -> Axis:
     psi_up, rate_up = trend_before(t, psi_unwrapped, sw.up)
     psi_dn, rate_dn = trend_before(t, psi_unwrapped, sw.down)
     m_up, se_up = circular_mean(psi_up)
-    m_dn, se_dn = circular_mean(psi_dn)
+    m_dn, se_dn = circular_mean(wrap(psi_dn - math.pi))
     spread_up = se_up * math.sqrt(max(np.count_nonzero(np.isfinite(psi_up)), 1))
-    if not math.isfinite(m_dn):
-        return Axis(m_up, se_up, 0.0, spread_up)
-    r_lo = float(np.nanmedian(rate_up))
-    r_hi = float(np.nanmedian(rate_dn))
-    gap = float(wrap(m_dn - math.pi - m_up))
-    delay = gap / (r_hi - r_lo) if np.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
+    sigma, se, delay = solve_switch_delay(m_up, se_up, m_dn, se_dn, float(np.nanmedian(rate_up)),
+                                          float(np.nanmedian(rate_dn)))
+    return Axis(sigma, se, delay, spread_up)
+
+
+def solve_switch_delay(a_up: float, se_up: float, a_dn: float, se_dn: float, r_lo: float,
+                       r_hi: float) -> tuple[float, float, float]:
+    """The angle A and the delay d from a_up = A + r_lo d and a_dn = A + r_hi d (the mean
+    angles at up- and down-switches, down already shifted by pi, with the turn rates before
+    them); returns (A, its standard error, d). A delay outside (-0.3, 1) s is not believed."""
+    if not math.isfinite(a_dn):
+        return a_up, se_up, 0.0
+    if not math.isfinite(a_up):
+        return a_dn, se_dn, 0.0
+    diff = r_hi - r_lo
+    usable = math.isfinite(diff) and abs(diff) > 1e-3
+    delay = float(wrap(a_dn - a_up)) / diff if usable else 0.0
     if not -0.3 < delay < 1.0:
         delay = 0.0
-    sigma = float(wrap(m_up - r_lo * delay)) if np.isfinite(r_lo) else m_up
-    # both means enter: se of sigma from se_up, se_dn through the two-equation solve
-    k = r_lo / (r_hi - r_lo) if np.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
-    se = math.sqrt(((1 + k) * se_up) ** 2 + (k * se_dn) ** 2)
-    return Axis(sigma, se, float(delay), spread_up)
+    angle = float(wrap(a_up - r_lo * delay)) if math.isfinite(r_lo) else a_up
+    k = r_lo / diff if usable else 0.0  # both means enter through the two-equation solve
+    return angle, math.sqrt(((1 + k) * se_up) ** 2 + (k * se_dn) ** 2), float(delay)

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import savgol_filter
 
-from estimators.spiral import circular_mean, command_levels, trend_before, wrap
+from estimators.spiral import circular_mean, command_levels, solve_switch_delay, trend_before, wrap
 
 from .errors import BadInputError, InsufficientDataError
 
@@ -142,17 +142,9 @@ def infer_onboard_dpsi(t, x, y, psi_u, a_p, target, levels, min_distance: float 
     o_dn, r_dn = offsets(dn)
     m_up, se_up = circular_mean(o_up)
     m_dn, se_dn = circular_mean(wrap(o_dn - math.pi))
-    if not math.isfinite(m_dn):
-        return m_up, se_up, 0.0
-    if not math.isfinite(m_up):
-        return m_dn, se_dn, 0.0
-    r_lo, r_hi = float(np.nanmedian(r_up)), float(np.nanmedian(r_dn))
-    gap = float(wrap(m_up - m_dn))  # = (r_hi - r_lo) * delay
-    delay = gap / (r_hi - r_lo) if abs(r_hi - r_lo) > 1e-3 else 0.0
-    if not -0.3 < delay < 1.0:
-        delay = 0.0
-    dpsi = float(wrap(m_up + r_lo * delay))
-    return dpsi, math.hypot(se_up, se_dn), delay
+    # the offsets are Δψ̂ - r·delay: the same solve as the calibration's axis, on -offsets
+    neg, se, delay = solve_switch_delay(-m_up, se_up, -m_dn, se_dn, float(np.nanmedian(r_up)), float(np.nanmedian(r_dn)))
+    return float(wrap(-neg)), se, delay
 
 
 # --- metrics -----------------------------------------------------------------------------

@@ -113,6 +113,17 @@ def _resync(buf, start: int, size: int) -> int | None:
     return best
 
 
+def _skip_damage(buf, off: int, size: int, rec: Recovery, why: str) -> int | None:
+    """Record damage at `off`; the offset of the next plausible chunk, or None (reading stops)."""
+    rec.damaged = True
+    nxt = _resync(buf, off + 1, size)
+    if nxt is None:
+        rec.stopped_at = f"byte {off} of {size} ({why})"
+    else:
+        rec.details.append(f"skipped {nxt - off} damaged bytes at {off}")
+    return nxt
+
+
 def _message_index(buf, start: int, end: int) -> tuple[int, int, int, int] | None:
     """(channel id, entries, first and last log time) of a MessageIndex record body.
 
@@ -169,24 +180,16 @@ def scan(buf, size: int, label: str) -> Scan:
                 rec.damaged = True
                 rec.stopped_at = f"byte {off} of {size} (file truncated inside a record)"
                 break
-            nxt = _resync(buf, off + 1, size)
-            rec.damaged = True
-            if nxt is None:
-                rec.stopped_at = f"byte {off} of {size} (damaged record framing)"
+            off = _skip_damage(buf, off, size, rec, "damaged record framing")
+            if off is None:
                 break
-            rec.details.append(f"skipped {nxt - off} damaged bytes at {off}")
-            off = nxt
             continue
         if op == OP_CHUNK:
             parsed = _parse_chunk_header(buf, off, size)
             if parsed is None:
-                rec.damaged = True
-                nxt = _resync(buf, off + 1, size)
-                if nxt is None:
-                    rec.stopped_at = f"byte {off} of {size} (damaged chunk header)"
+                off = _skip_damage(buf, off, size, rec, "damaged chunk header")
+                if off is None:
                     break
-                rec.details.append(f"skipped {nxt - off} damaged bytes at {off}")
-                off = nxt
                 continue
             ref, _ = parsed
             sc.chunks.append(ref)
