@@ -163,7 +163,7 @@ def read_csv(path: Path, overrides: Overrides):
                             f"{found_list}; name them with --column x=COLUMN --column y=COLUMN")
     t_ns, absolute, t_units = parse_time(df[cols["t"]], cols["t"], units.get("t"), overrides.time_units, label)
     warnings: list[str] = []
-    ok_t = np.isfinite(t_ns)
+    ok_t = np.isfinite(t_ns) & (np.abs(t_ns) < 9.2e18)  # beyond int64 ns is no time at all
     if not np.all(ok_t):
         warnings.append(f"{label}: {int(np.count_nonzero(~ok_t))} row(s) with no readable time dropped")
     frame = {role: _numeric(df[c])[ok_t] for role, c in cols.items() if role != "t"}
