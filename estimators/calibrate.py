@@ -179,11 +179,19 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         if ax.spread > math.radians(20):
             warnings.append(f"the headings at the up-switches spread by {math.degrees(ax.spread):.0f}°: the switching axis "
                             "is not constant (a homing run?); Δψ is not well defined")
-        if sw.source == "heading":
-            # The yaw rate's response to a command differs between rising and falling, so the
-            # delay is not quite the same at both switches: allow 0.15 s of difference.
-            mean_rate = 2 * math.pi / float(np.median(np.diff(bounds)))
-            sigma_se = math.hypot(sigma_se, mean_rate * 0.15)
+        # The solve assumes one delay at both kinds of switch. A discrete controller acts on
+        # its first tick after the crossing, and its orbit need not sample the tick's phase
+        # evenly, so the mean delays at up- and down-switches can differ by a fraction of a
+        # sample: MEDUSA's 10 Hz orbit (law 11, a0 45, da 15) shows 0.058 s against
+        # 0.041 s, 0.17 of the interval, which biases sigma by 0.25 deg. A difference d
+        # moves sigma by r_lo r_hi d / (r_hi - r_lo); it is counted with an sd of a sixth of
+        # the log's sampling interval (the orbit's phases mixed over the ticks give less, a
+        # locked orbit up to interval / sqrt 6), or 0.15 s when the switches come from the
+        # heading, whose yaw response differs between rising and falling.
+        r_lo, r_hi = ax.rates
+        gain = abs(r_lo * r_hi / (r_hi - r_lo)) if math.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
+        mismatch = 0.15 if sw.source == "heading" else float(np.median(np.diff(t))) / 6
+        sigma_se = math.hypot(sigma_se, gain * mismatch)
     else:
         sigma, sigma_se, delay = float(axis), 0.0, math.nan
     dpsi = float(wrap(course - sigma))

@@ -79,6 +79,11 @@ class Prepared:
     sigma_pos: float
     sigma_psi: float
     measured_uv: bool
+    # the commands as logged: the instants they change and the values from then on (exact
+    # times, not rounded to the resampled grid: a 0.1 s error in a switch is a degree of yaw)
+    cmd_t: np.ndarray
+    cmd_ap: np.ndarray
+    cmd_as: np.ndarray
 
 
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
@@ -126,7 +131,11 @@ def prepare(df: pd.DataFrame, current0=(0.0, 0.0), t_from=None, t_to=None) -> Pr
     else:
         u, v = c * xd + s * yd, -s * xd + c * yd
     du, dv, dr = _sg(u, dt, 1.5, 1), _sg(v, dt, 1.5, 1), _sg(r, dt, 1.5, 1)
-    return Prepared(t, x, y, psi, a_p, a_s, u, v, r, du, dv, dr, dt, sigma_pos, sigma_psi, measured)
+    raw_ap = d.a_p.to_numpy(float)
+    raw_as = np.nan_to_num(d.a_s.to_numpy(float)) if "a_s" in d.columns else np.zeros_like(raw_ap)
+    change = np.r_[True, (np.diff(raw_ap) != 0) | (np.diff(raw_as) != 0)]
+    return Prepared(t, x, y, psi, a_p, a_s, u, v, r, du, dv, dr, dt, sigma_pos, sigma_psi, measured,
+                    t0[change], raw_ap[change], raw_as[change])
 
 
 def equation_error(p: Prepared, K: float) -> VehicleParams:
@@ -154,8 +163,121 @@ def equation_error(p: Prepared, K: float) -> VehicleParams:
                          N_rr=-max(dnrr, FLOOR["N_rr"]))
 
 
+def _align(sx, sy, sp, ox, oy, op, tt, cur, sigma_pos, sigma_psi):
+    """Residuals (north, east, heading) of simulated paths through the water (sx, sy, sp;
+    segments by samples) against observed ones, after each segment's best rigid motion:
+    2-D Procrustes with the heading residuals in the same weighted least-squares sense, the
+    current's drift cur*tt (fixed in the world frame) added after the rotation."""
+    ax, ay = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
+    dt_c = tt - tt.mean(axis=1, keepdims=True)
+    bx = ox - ox.mean(axis=1, keepdims=True) - cur[0] * dt_c
+    by = oy - oy.mean(axis=1, keepdims=True) - cur[1] * dt_c
+    wp, wh = 1.0 / sigma_pos**2, 1.0 / sigma_psi**2
+    e = wrap(sp - op)
+    sc = np.sum(ax * bx + ay * by, axis=1) * wp
+    ss = np.sum(ax * by - ay * bx, axis=1) * wp
+    th = np.arctan2(ss, sc)
+    n = e.shape[1]
+    for _ in range(4):  # Newton on f(th) = -2(sc cos th + ss sin th) + wh sum (th + e)^2
+        g = 2 * (sc * np.sin(th) - ss * np.cos(th)) + 2 * wh * (n * th + e.sum(axis=1))
+        h = 2 * (sc * np.cos(th) + ss * np.sin(th)) + 2 * wh * n
+        th = th - g / np.where(h > 0, h, 1.0)
+    c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
+    return (c * ax - s_ * ay) - bx, (s_ * ax + c * ay) - by, wrap(e + th[:, None])
+
+
 class _Problem:
-    """Residuals of the output-error fit over segments, simulated in one parallel batch."""
+    """Residuals of the output-error fit: one open-loop run of the logged commands through the
+    whole log, compared with the log segment by segment after each segment's best rigid motion.
+
+    The body velocities (u, v, r) of (4)-(6) depend on the commands alone, not on where the
+    vehicle is or where it points, and they forget their initial value within seconds. So
+    they are simulated once through the whole log from its first state: no segment starts
+    from a velocity derived from noisy positions (which biased the drift, and so V_f). What
+    the integration of a slightly wrong model accumulates, the pose, is taken out per
+    segment: the optimal translation and rotation of the path through the water (2-D
+    Procrustes, with the heading residuals in the same least-squares sense), in closed form.
+    The current's drift is fixed in the world frame and is added after the rotation."""
+
+    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float = MEDUSA.L):
+        self.p, self.K, self.arm = p, K, arm
+        span = float(p.t[-1] - p.t[0])
+        self.burn = int(round(burn_s / p.dt))  # the first state's error dies out in the burn
+        usable = span - burn_s
+        n_seg = int(usable // segment_s)
+        if n_seg < 1:
+            n_seg, segment_s = 1, usable
+        self.segment_s = segment_s
+        self.n_t = p.t.size
+        self.i0 = self.burn + int(round(segment_s / p.dt)) * np.arange(n_seg)
+        n_len = int(round(segment_s / p.dt))
+        self.idx = np.clip(self.i0[:, None] + np.arange(n_len)[None, :], 0, self.n_t - 1)
+        self.obs_x, self.obs_y, self.obs_psi = p.x[self.idx], p.y[self.idx], p.psi[self.idx]
+        self.tt = p.t[self.idx] - p.t[self.idx[:, :1]]
+        self.cmd_t, self.cmd_ap, self.cmd_as = p.cmd_t, p.cmd_ap, p.cmd_as
+        self.nu0 = (float(p.u[0]), float(p.v[0]), float(p.r[0]))
+
+    N_GLOBAL = len(FREE) + 3  # parameters, current (N, E), command delay
+    CURRENT = slice(len(FREE), len(FREE) + 2)
+
+    def theta0(self, vp: VehicleParams, cur: tuple[float, float]) -> np.ndarray:
+        return np.r_[[math.log(abs(getattr(vp, n))) for n in FREE], cur[0], cur[1], 0.0]
+
+    def unpack(self, th: np.ndarray) -> tuple[VehicleParams, tuple[float, float], float]:
+        vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in zip(FREE, th[:len(FREE)])}
+        g = len(FREE)
+        return VehicleParams(K=self.K, L=self.arm, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
+
+    def scenario(self, th: np.ndarray) -> Scenario:
+        params, _, delay = self.unpack(th)
+        law = CommandLaw(self.cmd_t - delay, self.cmd_ap, self.cmd_as)
+        return Scenario(params, law, start=(0.0, 0.0, float(self.p.psi[0])), nu0=self.nu0, t0=float(self.p.t[0]))
+
+    def aligned(self, out: np.ndarray, cur: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unweighted residuals (north, east, heading), each (segments, samples), of the
+        whole-log run `out` (samples, columns) after each segment's best rigid motion."""
+        return _align(out[self.idx, 1], out[self.idx, 2], out[self.idx, 3], self.obs_x, self.obs_y, self.obs_psi,
+                      self.tt, cur, self.p.sigma_pos, self.p.sigma_psi)
+
+    def residuals_from(self, out: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
+        rx, ry, rp = self.aligned(out, cur)
+        r = np.concatenate([rx / self.p.sigma_pos, ry / self.p.sigma_pos, rp / self.p.sigma_psi], axis=1).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    def run(self, thetas: list[np.ndarray]) -> np.ndarray:
+        """Whole-log runs, (len(thetas), samples, columns), in one parallel batch."""
+        res = simulate_batch([self.scenario(th) for th in thetas], float(self.p.t[-1] - self.p.t[0]),
+                             controller_rate=None, dt=min(0.1, self.p.dt), output_rate=1.0 / self.p.dt, max_events=1)
+        out = res.out[:, :self.n_t]
+        if out.shape[1] < self.n_t:  # the grid's last sample fell just short: hold it
+            out = np.concatenate([out, np.repeat(out[:, -1:], self.n_t - out.shape[1], axis=1)], axis=1)
+        return out
+
+    def fun(self, th):
+        return self.residuals_from(self.run([th])[0], self.unpack(th)[1])
+
+    def jac(self, th):
+        """Forward differences, every perturbed run in one parallel batch (the current needs
+        no run of its own: it enters after the simulation)."""
+        steps = 1e-4 * np.maximum(1.0, np.abs(th))
+        steps[-1] = 2e-3  # command delay [s]
+        cur_i = set(range(th.size)[self.CURRENT])
+        sim_i = [i for i in range(th.size) if i not in cur_i]
+        thetas = [th] + [th + np.eye(th.size)[i] * steps[i] for i in sim_i]
+        outs = self.run(thetas)
+        cur = self.unpack(th)[1]
+        base = self.residuals_from(outs[0], cur)
+        J = np.empty((base.size, th.size))
+        for k, i in enumerate(sim_i):
+            J[:, i] = (self.residuals_from(outs[k + 1], cur) - base) / steps[i]
+        for i in cur_i:
+            c2 = self.unpack(th + np.eye(th.size)[i] * steps[i])[1]
+            J[:, i] = (self.residuals_from(outs[0], c2) - base) / steps[i]
+        return np.where(np.isfinite(J), J, 0.0)
+
+
+class _RestartProblem:
+    """Short segments, each started from the logged state: the basin finder."""
 
     def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float = MEDUSA.L):
         self.p, self.K, self.arm = p, K, arm
@@ -170,8 +292,7 @@ class _Problem:
         idx = self.i0[:, None] + np.arange(self.n_out + 1)[None, :]
         self.idx = np.clip(idx, 0, p.t.size - 1)
         self.obs_x, self.obs_y, self.obs_psi = p.x[self.idx], p.y[self.idx], p.psi[self.idx]
-        change = np.r_[True, (np.diff(p.a_p) != 0) | (np.diff(p.a_s) != 0)]
-        self.cmd_t, self.cmd_ap, self.cmd_as = p.t[change], p.a_p[change], p.a_s[change]
+        self.cmd_t, self.cmd_ap, self.cmd_as = p.cmd_t, p.cmd_ap, p.cmd_as
         ps = _sg(p.psi, p.dt, 2.5)
         self.start_state = [(float(_sg(p.x, p.dt, 2.5)[i]), float(_sg(p.y, p.dt, 2.5)[i]), float(ps[i])) for i in self.i0]
         self.start_nu = [(float(p.u[i]), float(p.v[i]), float(p.r[i])) for i in self.i0]
@@ -192,35 +313,18 @@ class _Problem:
         return [Scenario(params, law, start=s0, nu0=nu, current=cur, t0=float(self.p.t[i]))
                 for s0, nu, i in zip(self.start_state, self.start_nu, self.i0)]
 
-    def residuals_from(self, out: np.ndarray) -> np.ndarray:
-        """Weighted position and heading residuals, segment by segment, after the best rigid
-        motion of each simulated segment (variable projection).
-
-        Each segment starts from the logged state, whose noise would otherwise dominate:
-        errors in its start position, heading and velocities leave the path offset and
-        rotated. The optimal translation and rotation (2-D Procrustes, with the heading
-        residuals in the same least-squares sense) are solved in closed form per segment."""
+    def residuals_from(self, out: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
+        """As _Problem's, each segment's simulation (which carries the current) re-expressed
+        as the path through the water first."""
         sl = slice(self.burn, None)
-        sx, sy, sp = out[:, sl, 1], out[:, sl, 2], out[:, sl, 3]
-        ox, oy, op = self.obs_x[:, sl], self.obs_y[:, sl], self.obs_psi[:, sl]
-        ax, ay = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
-        bx, by = ox - ox.mean(axis=1, keepdims=True), oy - oy.mean(axis=1, keepdims=True)
-        wp = 1.0 / self.p.sigma_pos**2
-        wh = 1.0 / self.p.sigma_psi**2
-        e = wrap(sp - op)
-        sc = np.sum(ax * bx + ay * by, axis=1) * wp
-        ss = np.sum(ax * by - ay * bx, axis=1) * wp
-        th = np.arctan2(ss, sc)
-        n = e.shape[1]
-        for _ in range(4):  # Newton on f(th) = -2(sc cos th + ss sin th) + wh sum (th + e)^2
-            g = 2 * (sc * np.sin(th) - ss * np.cos(th)) + 2 * wh * (n * th + e.sum(axis=1))
-            h = 2 * (sc * np.cos(th) + ss * np.sin(th)) + 2 * wh * n
-            th = th - g / np.where(h > 0, h, 1.0)
-        c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
-        rx = (c * ax - s_ * ay) - bx
-        ry = (s_ * ax + c * ay) - by
-        rp = wrap(e + th[:, None])
-        return np.concatenate([rx / self.p.sigma_pos, ry / self.p.sigma_pos, rp / self.p.sigma_psi], axis=1).ravel()
+        tt = out[:, sl, 0] - out[:, sl.start:sl.start + 1, 0]
+        water = out[:, sl].copy()
+        water[:, :, 1] -= cur[0] * tt
+        water[:, :, 2] -= cur[1] * tt
+        rx, ry, rp = _align(water[:, :, 1], water[:, :, 2], water[:, :, 3], self.obs_x[:, sl], self.obs_y[:, sl],
+                            self.obs_psi[:, sl], tt, cur, self.p.sigma_pos, self.p.sigma_psi)
+        r = np.concatenate([rx / self.p.sigma_pos, ry / self.p.sigma_pos, rp / self.p.sigma_psi], axis=1).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
 
     def run(self, thetas: list[np.ndarray]) -> np.ndarray:
         sc = [s for th in thetas for s in self.scenarios(th)]
@@ -230,8 +334,7 @@ class _Problem:
         return res.out.reshape(len(thetas), k, res.out.shape[1], res.out.shape[2])
 
     def fun(self, th):
-        r = self.residuals_from(self.run([th])[0])
-        return np.where(np.isfinite(r), r, 1e3)
+        return self.residuals_from(self.run([th])[0], self.unpack(th)[1])
 
     def jac(self, th):
         """Forward differences, every perturbed run in one parallel batch."""
@@ -239,10 +342,10 @@ class _Problem:
         steps[-1] = 2e-3  # command delay [s]
         thetas = [th] + [th + np.eye(th.size)[i] * steps[i] for i in range(th.size)]
         outs = self.run(thetas)
-        base = self.residuals_from(outs[0])
+        base = self.residuals_from(outs[0], self.unpack(th)[1])
         J = np.empty((base.size, th.size))
         for i in range(th.size):
-            J[:, i] = (self.residuals_from(outs[i + 1]) - base) / steps[i]
+            J[:, i] = (self.residuals_from(outs[i + 1], self.unpack(thetas[i + 1])[1]) - base) / steps[i]
         return np.where(np.isfinite(J), J, 0.0)
 
 
@@ -268,9 +371,8 @@ def _grid_starts(short: "_Problem", candidates: list[VehicleParams], cur0, keep:
     costs = []
     for i in range(0, len(thetas), 64):
         outs = short.run(thetas[i:i + 64])
-        for out in outs:
-            r = short.residuals_from(out)
-            costs.append(float(np.sum(np.where(np.isfinite(r), r, 1e3) ** 2)))
+        for th, out in zip(thetas[i:i + 64], outs):
+            costs.append(float(np.sum(short.residuals_from(out, short.unpack(th)[1]) ** 2)))
     order = np.argsort(costs)
     return [thetas[i] for i in order[:keep]]
 
@@ -314,17 +416,25 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     except (ArithmeticError, ValueError) as exc:
         warnings.append(f"equation-error step failed ({exc}); started from MEDUSA's parameters")
 
-    # Short segments first: the turning geometry alone, a wide basin; then long ones, where
-    # the slow drift (and so the current and the limit cycle) is resolved.
+    # Three stages, each a least-squares problem on the same parameters:
+    # 1. short segments, each restarted from the logged state: the turning geometry alone,
+    #    the widest basin (from the best of a grid of starts), but biased, because the
+    #    logged velocities a segment starts from carry the position noise;
+    # 2. the same short segments cut from one run through the whole log (no restarts, no
+    #    bias), which moves the fit little and so converges quickly;
+    # 3. long segments of that run, which resolve the slow drift, and so the current and
+    #    the limit cycle, from the better of the two candidates.
+    restart = _RestartProblem(p, K, min(20.0, segment_s), burn_s, arm)
     short = _Problem(p, K, min(20.0, segment_s), burn_s, arm)
-    starts = _grid_starts(short, candidates, cur0)
+    starts = _grid_starts(restart, candidates, cur0)
     try:
         best = None
         for th0 in starts:
-            s1 = least_squares(short.fun, th0, jac=short.jac, method="lm", max_nfev=30, ftol=1e-8, xtol=1e-8)
-            if best is None or s1.cost < best.cost:
-                best = s1
-        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=40, ftol=1e-10, xtol=1e-10)
+            s1 = least_squares(restart.fun, th0, jac=restart.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
+            s2 = least_squares(short.fun, s1.x, jac=short.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
+            if best is None or s2.cost < best.cost:
+                best = s2
+        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=80, ftol=1e-10, xtol=1e-10)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise ArithmeticError(f"the output-error optimiser failed: {exc}") from None
     params, cur, delay = prob.unpack(sol.x)
@@ -360,15 +470,11 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     if poorly:
         warnings.append("the log does not excite the model enough to identify " + ", ".join(poorly) +
                         " (standard error above half the value); the limit cycle may still be well determined")
-    # NRMSE per channel.
-    sim_out = prob.run([sol.x])[0]
-    sl = slice(prob.burn, None)
+    # NRMSE per channel, after each segment's rigid motion (the residuals the fit minimised).
+    aligned = prob.aligned(prob.run([sol.x])[0], cur)
     nrmse = {}
-    for name, col, obs in (("x", 1, prob.obs_x), ("y", 2, prob.obs_y), ("psi", 3, prob.obs_psi)):
-        e = sim_out[:, sl, col] - obs[:, sl]
-        if name == "psi":
-            e = wrap(e)
-        rng = float(np.ptp(obs[:, sl])) if name != "psi" else 2 * math.pi
+    for name, e, obs in (("x", aligned[0], prob.obs_x), ("y", aligned[1], prob.obs_y), ("psi", aligned[2], None)):
+        rng = float(np.ptp(obs)) if obs is not None else 2 * math.pi
         nrmse[name] = float(np.sqrt(np.mean(e**2)) / rng) if rng > 0 else math.nan
     lc_json, radius = None, None
     if levels is not None and levels.lo > 0:

@@ -13,7 +13,10 @@ from .errors import EstimationError
 
 
 def wrap(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    """Angles to [-pi, pi] (rint, not %, which costs ten times as much on arrays)."""
+    a = np.asarray(a)
+    with np.errstate(invalid="ignore"):  # an infinite angle is NaN, as it should be
+        return a - (2 * np.pi) * np.rint(a * (0.5 / np.pi))
 
 
 def circular_mean(a: np.ndarray) -> tuple[float, float]:
@@ -201,6 +204,7 @@ class Axis:
     sigma_se: float
     delay_s: float
     spread: float  # circular spread of the headings at up-switches [rad]
+    rates: tuple[float, float] = (math.nan, math.nan)  # turn rates before up- and down-switches [rad/s]
 
 
 def switching_axis(t, psi_unwrapped, sw: Switches) -> Axis:
@@ -216,7 +220,7 @@ def switching_axis(t, psi_unwrapped, sw: Switches) -> Axis:
     spread_up = se_up * math.sqrt(max(np.count_nonzero(np.isfinite(psi_up)), 1))
     sigma, se, delay = solve_switch_delay(m_up, se_up, m_dn, se_dn, float(np.nanmedian(rate_up)),
                                           float(np.nanmedian(rate_dn)))
-    return Axis(sigma, se, delay, spread_up)
+    return Axis(sigma, se, delay, spread_up, (float(np.nanmedian(rate_up)), float(np.nanmedian(rate_dn))))
 
 
 def solve_switch_delay(a_up: float, se_up: float, a_dn: float, se_dn: float, r_lo: float,

@@ -103,9 +103,9 @@ def limit_cycle(
     """The paper's averaging procedure (Remark 3) applied to the model.
 
     Law (11) from rest; the transient ends at the first up-switch after which every
-    period stays within tolerance of the settled period (1e-5 relative for the continuous
-    law, one controller tick for a discrete one); the displacement is then averaged over
-    whole switching periods.
+    period stays settled: within 1e-5 (relative) of the late periods' median for the
+    continuous law; for a discrete one, within the band the late periods span, widened by a
+    controller tick. The displacement is then averaged over whole switching periods.
     """
     if not a0 - da > 0:
         raise ValueError(f"law (11) needs a0 - da > 0 to keep turning; got a0={a0}, da={da}")
@@ -126,9 +126,16 @@ def limit_cycle(
     if t_up.size < 6:
         raise ArithmeticError(f"law (11) produced only {t_up.size} up-switches in {duration:.0f} s")
     periods = np.diff(t_up)
-    settled = float(np.median(periods[periods.size // 2:]))
-    tol = 1e-5 * settled if controller_rate is None else 1.0 / controller_rate + 1e-9
-    bad = np.nonzero(np.abs(periods - settled) > tol)[0]
+    late = periods[periods.size // 2:]
+    if controller_rate is None:  # a true periodic orbit: every period the same
+        settled = float(np.median(late))
+        bad = np.nonzero(np.abs(periods - settled) > 1e-5 * settled)[0]
+    else:
+        # Switching on controller ticks, the orbit is periodic only up to the ticks, and a
+        # fast yaw response can spread the periods over several ticks (13.2, 13.2, 13.5 s,
+        # ...): settled means inside the band the late periods span, give or take a tick.
+        tick = 1.0 / controller_rate + 1e-9
+        bad = np.nonzero((periods < late.min() - tick) | (periods > late.max() + tick))[0]
     i0 = int(bad[-1]) + 1 if bad.size else 0
     if t_up.size - 1 - i0 < 3:
         raise ArithmeticError("law (11) did not settle into a limit cycle")

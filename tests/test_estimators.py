@@ -14,13 +14,17 @@ from sim.sensors import SensorConfig, sense
 
 
 def as_logged(truth, cfg=SensorConfig(), seed=0):
-    """The canonical table ingest makes of a sensor log: compass timeline, GPS interpolated,
-    commands held (as tests/test_logs_* check the real ingest does)."""
+    """The canonical table ingest makes of a sensor log: compass timeline plus the instants
+    the command switches level, GPS and compass interpolated, commands held (as
+    tests/test_logs_* check the real ingest does)."""
     s = sense(truth, cfg, seed=seed)
     c, g, k = s["compass"], s["gps"], s["commands"]
-    i = np.clip(np.searchsorted(k.t, c.t, side="right") - 1, 0, None)
-    return pd.DataFrame({"t": c.t, "x": np.interp(c.t, g.t, g.x), "y": np.interp(c.t, g.t, g.y), "psi": c.psi,
-                         "a_p": k.a_p.to_numpy()[i], "a_s": k.a_s.to_numpy()[i]})
+    kt, ap = k.t.to_numpy(), k.a_p.to_numpy()
+    t = np.union1d(c.t.to_numpy(), kt[1:][np.diff(ap) != 0])
+    t = t[(t >= c.t.iloc[0]) & (t <= c.t.iloc[-1])]
+    i = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, None)
+    return pd.DataFrame({"t": t, "x": np.interp(t, g.t, g.x), "y": np.interp(t, g.t, g.y), "psi": np.interp(t, c.t, c.psi),
+                         "a_p": ap[i], "a_s": k.a_s.to_numpy()[i]})
 
 
 @pytest.fixture(scope="module")
@@ -103,15 +107,19 @@ def test_missing_heading_names_the_role():
         calibrate(pd.DataFrame({"t": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 1.0]}))
 
 
-def test_fit_recovers_a_vehicle_that_is_not_medusa():
+# Vehicles 1, 3 and 4 are the ones an earlier fit (segments restarted from velocities
+# derived from noisy positions) missed by 5 % in V_f or 5 deg in delta psi; the sensor seeds
+# differ so the command log's clock phase differs too.
+@pytest.mark.parametrize("vehicle, sensors", [(1, 3), (3, 11), (4, 7), (5, 3)])
+def test_fit_recovers_a_vehicle_that_is_not_medusa(vehicle, sensors):
     # Each parameter scaled by its own factor in [0.5, 2] (K fixes the scale and stays).
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(vehicle)
     true = MEDUSA.scaled(**{n: float(rng.uniform(0.5, 2.0)) for n in PARAM_NAMES if n != "K"})
     lc_true = limit_cycle(true, 66, 33)
     current = (0.0, 0.3 * lc_true.v_f)
     run = simulate(true, HomingLaw(66, 33, math.radians(-90), (0.0, 0.0)), start=(-20.0, 20.0, 0.0), duration=1800.0,
                    current=current, output_rate=20.0)
-    f = fit(as_logged(run, seed=3))
+    f = fit(as_logged(run, seed=sensors))
     assert f.limit_cycle["delta_psi_deg"] == pytest.approx(math.degrees(lc_true.delta_psi), abs=2.0)
     assert f.limit_cycle["v_f"] == pytest.approx(lc_true.v_f, rel=0.04)
     assert f.current[0] == pytest.approx(current[0], abs=0.005) and f.current[1] == pytest.approx(current[1], abs=0.005)

@@ -304,12 +304,15 @@ def test_a_corrupt_chunk_is_dropped_and_the_rest_kept(tmp_path, homing_truth, ho
     assert res.recovery.damaged and res.recovery.dropped_chunks >= 1
     df = res.table
     # every sample kept is one of the intact file's, unchanged: no garbage decoded
+    # (a command switch inside the lost span keeps its row, with no position: NaN, not made up)
     merged = df.merge(full, on="t", suffixes=("", "_full"))
-    assert len(merged) == len(df) and np.allclose(merged.x, merged.x_full)
+    assert len(merged) == len(df)
+    has_x = np.isfinite(merged.x).to_numpy()
+    assert np.allclose(merged.x[has_x], merged.x_full[has_x])
     missing = len(full) - len(df)
     assert 0 < missing < 0.25 * len(full)
     # a gap is kept, not bridged
-    assert np.max(np.diff(df.t)) > 4.0
+    assert np.max(np.diff(df.t[np.isfinite(df.x)])) > 4.0
 
 
 def test_no_footer_still_reads_everything(tmp_path, homing_truth, homing_sensed):
@@ -458,3 +461,27 @@ def test_a_camera_topic_is_never_decoded(tmp_path, monkeypatch):
     assert np.allclose(res.table.x, np.arange(30))
     cam = [t for t in res.topics if t.name == "/camera/image"][0]
     assert cam.count == 30 and cam.roles == []
+
+
+def test_a_command_switch_keeps_its_logged_time_in_the_table():
+    from replay.logs.table import Stream, merge
+
+    ns = 1_000_000_000
+    t_pos = np.arange(0, 100) * ns // 10  # 10 Hz position, 10 s
+    pos = Stream("nav", "odometry", t_pos, {"x": t_pos / ns, "y": 0 * t_pos})
+    t_cmd = 14_000_000 + np.arange(0, 499) * ns // 50  # 50 Hz commands, on their own clock
+    level = np.where(t_cmd < 1_234_000_000, 33.0, 99.0)  # held 1.22 s, then a switch between samples
+    pd_loop = 50 + 10 * np.sin(t_cmd / ns)  # from 5 s on, a PD loop changing at every sample
+    a_p = np.where(t_cmd < 5 * ns, level, pd_loop)
+    cmd = Stream("port", "float64", t_cmd, {"a_p": a_p})
+    df, start = merge({"x": pos, "y": pos, "a_p": cmd})
+    t = df.t.to_numpy()
+    at = np.nonzero(np.isclose(t, 1.234))[0]
+    assert at.size == 1  # the switch has its own row, 1.234 s, not the next sample's 1.3 s
+    assert df.a_p.iloc[at[0]] == 99.0 and df.a_p.iloc[at[0] - 1] == 33.0
+    assert df.x.iloc[at[0]] == pytest.approx(1.234)  # position interpolated at the switch
+    # the PD loop's first change (5.014 s, after the 99 level held from 1.234 s) has a row,
+    # its changes at every sample after that add none (their timing is the timeline's)
+    assert np.any(np.isclose(t, 5.014))
+    assert np.count_nonzero(t > 5.02) == np.count_nonzero(t_pos / ns > 5.02)
+    assert len(df) == len(t_pos) + 2

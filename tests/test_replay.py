@@ -90,7 +90,9 @@ def test_the_recording_holds_every_entity_with_its_rows(replayed, incident):
     assert rows(rrd, "/map/logged/vehicle", "Points2D:positions") == n_after
     assert rows(rrd, "/series/distance/logged", "Scalars:scalars") == n_after
     n_pred = rows(rrd, "/map/predicted/vehicle", "Points2D:positions")
-    assert abs(n_pred - n_after) <= 2
+    # the prediction is sampled at the log's rate (the log also has rows at its command switches)
+    span = float(df.t.iloc[-1]) - out["fault_s"]
+    assert abs(n_pred - span / float(np.median(np.diff(df.t)))) <= 2
     for entity, comp in (("/map/open_loop/vehicle", "Points2D:positions"), ("/map/what_if/0/vehicle", "Points2D:positions"),
                          ("/series/u/predicted", "Scalars:scalars"), ("/series/a_p/logged", "Scalars:scalars"),
                          ("/series/a_s/open_loop", "Scalars:scalars"), ("/series/position_error/closed_loop", "Scalars:scalars")):

@@ -135,6 +135,39 @@ def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_g
     return out
 
 
+SWITCH_HOLD_S = 0.5
+
+
+def _with_switch_instants(t_base: np.ndarray, streams: dict[str, Stream]) -> np.ndarray:
+    """The timeline plus the instants a thruster command switches to a new level after
+    holding the last one for SWITCH_HOLD_S or more (a switching law's a0 ± Δa), so that a
+    switch keeps its logged time instead of moving to the next position or heading sample:
+    at 10 Hz that is up to 0.1 s, a degree of yaw at the turning rates of a spiral. A command
+    that changes at every sample (a PD loop) adds nothing: its timing is no coarser than the
+    timeline's."""
+    extra = []
+    for name in HELD:
+        if name not in streams:
+            continue
+        st = streams[name]
+        v = st.data[name]
+        ok = np.isfinite(v)
+        t, v = st.t_ns[ok], v[ok]
+        if t.size < 2:
+            continue
+        change = np.nonzero(np.diff(v) != 0)[0] + 1
+        if change.size == 0:
+            continue
+        prev = np.r_[t[0], t[change[:-1]]]
+        keep = change[(t[change] - prev) >= SWITCH_HOLD_S * 1e9]
+        extra.append(t[keep])
+    if not extra:
+        return t_base
+    add = np.concatenate(extra)
+    add = add[(add > t_base[0]) & (add < t_base[-1])]
+    return np.union1d(t_base, add) if add.size else t_base
+
+
 def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
     ok = np.isfinite(v)
     t_src, v = t_src[ok], v[ok]
@@ -168,6 +201,7 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
         hs = streams["psi"]
         if rate_hz(hs.t_ns) > 1.2 * rate_hz(t_base) and hs.t_ns.size:
             t_base = hs.t_ns[(hs.t_ns >= t_base[0]) & (hs.t_ns <= t_base[-1])]
+    t_base = _with_switch_instants(t_base, streams)
     max_gap_ns = max_gap_s * 1e9
     cols: dict[str, np.ndarray] = {}
     for name, st in streams.items():
