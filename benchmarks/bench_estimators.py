@@ -6,23 +6,24 @@
 from __future__ import annotations
 
 import math
+import tempfile
 import time
-
-import numpy as np
-import pandas as pd
+from pathlib import Path
 
 from estimators.calibrate import calibrate
 from estimators.fit import fit
 from sim import MEDUSA, DirectionLaw, HomingLaw, simulate
-from sim.sensors import SensorConfig, sense
+from sim.sensors import SensorConfig
 
 
 def logged(truth, seed=0):
-    s = sense(truth, SensorConfig(), seed=seed)
-    c, g, k = s["compass"], s["gps"], s["commands"]
-    i = np.clip(np.searchsorted(k.t, c.t, side="right") - 1, 0, None)
-    return pd.DataFrame({"t": c.t, "x": np.interp(c.t, g.t, g.x), "y": np.interp(c.t, g.t, g.y), "psi": c.psi,
-                         "a_p": k.a_p.to_numpy()[i], "a_s": k.a_s.to_numpy()[i]})
+    """The canonical table of the mission MCAP our sensor models write (the real ingest)."""
+    from replay.logs import read_log
+    from replay.simulate_out import write_simulation
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_simulation(truth, Path(tmp) / "log.mcap", sensors=SensorConfig(), seed=seed)
+        return read_log(path)
 
 
 def main() -> None:

@@ -155,10 +155,12 @@ def run_metrics(t, x, y, a_p, target, radius, switch_times, smooth_dt=None) -> M
     inside = np.nonzero(ok & (d <= radius))[0]
     tail = t >= t[-1] - min(120.0, 0.25 * (t[-1] - t[0]))
     if smooth_dt:
-        # a noisy fix-to-fix path is longer than the real one: smooth over 3 s, step by 1 s
-        every = max(1, int(round(1.0 / smooth_dt)))
-        xs = _smooth(np.nan_to_num(x), smooth_dt, 3.0)[::every]
-        ys = _smooth(np.nan_to_num(y), smooth_dt, 3.0)[::every]
+        # A noisy fix-to-fix path is longer than the real one: smooth over 5 s and step by
+        # 2 s. Every run, logged or simulated, is measured this way, so the chords' cut of
+        # the turns (about 1 % on a spiral's smallest turn) is the same for all of them.
+        every = max(1, int(round(2.0 / smooth_dt)))
+        xs = _smooth(np.nan_to_num(x), smooth_dt, 5.0)[::every]
+        ys = _smooth(np.nan_to_num(y), smooth_dt, 5.0)[::every]
     else:
         xs, ys = x, y
     step = np.hypot(np.diff(xs), np.diff(ys))
@@ -297,7 +299,8 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
             sw = logged_switches(tr.t.to_numpy(), tr.a_p.to_numpy())
         else:
             sw = effective_switches(tr) if rate is None else np.asarray(tr.attrs["switch_events"]["t"])
-        m = run_metrics(tr.t.to_numpy(), tr.x.to_numpy(), tr.y.to_numpy(), tr.a_p.to_numpy(), target_ned, radius, sw)
+        m = run_metrics(tr.t.to_numpy(), tr.x.to_numpy(), tr.y.to_numpy(), tr.a_p.to_numpy(), target_ned, radius, sw,
+                        smooth_dt=dt)
         return Run(label, tr, m, sw, color)
 
     progress("re-simulating the homing: closed loop, open loop and what-ifs")

@@ -15,8 +15,8 @@ from sim.sensors import SensorConfig, sense
 
 def as_logged(truth, cfg=SensorConfig(), seed=0):
     """The canonical table ingest makes of a sensor log: compass timeline plus the instants
-    the command switches level, GPS and compass interpolated, commands held (as
-    tests/test_logs_* check the real ingest does)."""
+    the command switches between its levels (here every change is one), GPS and compass
+    interpolated, commands held (as tests/test_logs_* check the real ingest does)."""
     s = sense(truth, cfg, seed=seed)
     c, g, k = s["compass"], s["gps"], s["commands"]
     kt, ap = k.t.to_numpy(), k.a_p.to_numpy()

@@ -480,8 +480,24 @@ def test_a_command_switch_keeps_its_logged_time_in_the_table():
     assert at.size == 1  # the switch has its own row, 1.234 s, not the next sample's 1.3 s
     assert df.a_p.iloc[at[0]] == 99.0 and df.a_p.iloc[at[0] - 1] == 33.0
     assert df.x.iloc[at[0]] == pytest.approx(1.234)  # position interpolated at the switch
-    # the PD loop's first change (5.014 s, after the 99 level held from 1.234 s) has a row,
-    # its changes at every sample after that add none (their timing is the timeline's)
-    assert np.any(np.isclose(t, 5.014))
-    assert np.count_nonzero(t > 5.02) == np.count_nonzero(t_pos / ns > 5.02)
-    assert len(df) == len(t_pos) + 2
+    # a PD loop, a new value at every sample, adds no rows: its timing is the timeline's
+    assert not np.any(np.isclose(t, 5.014))
+    assert len(df) == len(t_pos) + 1
+
+
+def test_one_tick_pulses_of_a_chattering_law_survive_the_merge():
+    from replay.logs.table import Stream, merge
+
+    ns = 1_000_000_000
+    t_pos = np.arange(0, 200) * ns // 10  # 10 Hz timeline
+    pos = Stream("nav", "odometry", t_pos, {"x": 0.0 * t_pos, "y": 0.0 * t_pos})
+    t_cmd = 37_000_000 + np.arange(0, 199) * ns // 10  # 10 Hz commands on another phase
+    a_p = np.where(np.arange(199) % 2 == 0, 33.0, 99.0)  # a level held for one tick only
+    a_p[:50] = 33.0
+    df, _ = merge({"x": pos, "y": pos, "a_p": Stream("port", "float64", t_cmd, {"a_p": a_p})})
+    df = df[np.isfinite(df.a_p)]  # from the first command on
+    logged = np.diff(a_p) != 0
+    table = np.diff(df.a_p.to_numpy()) != 0
+    assert np.count_nonzero(table) == np.count_nonzero(logged)  # every pulse is still there
+    # and each at its logged time
+    assert np.allclose(df.t.to_numpy()[1:][table], (t_cmd[1:][logged] - t_pos[0]) / ns)

@@ -135,3 +135,25 @@ def test_a_model_file_of_the_wrong_shape(incident, tmp_path):
     model.write_text(json.dumps({"params": {"L": 0.25, "m_u": 37}}))
     res = run_cli("replay", incident, "--model", model, "--rrd", tmp_path / "x.rrd")
     assert res.returncode == 2 and "lacks parameter" in res.stderr and not (tmp_path / "x.rrd").exists()
+
+
+def test_distance_travelled_from_a_noisy_log_matches_the_true_path():
+    # GPS noise makes a fix-to-fix path longer than the real one (the sample incident read
+    # 16 % long against its own prediction); measured the same way, the noisy log and the
+    # noiseless truth agree within a few percent, and both are close to the true length.
+    from replay.pipeline import run_metrics
+    from sim import MEDUSA, HomingLaw, simulate
+    from tests.test_estimators import as_logged
+
+    truth = simulate(MEDUSA, HomingLaw(66, 33, math.radians(-90), (0.0, 0.0)), start=(-20.0, 20.0, 0.0),
+                     duration=1200.0, current=(0.0, 0.02), output_rate=10.0)
+    true_length = float(np.sum(np.hypot(np.diff(truth.x), np.diff(truth.y))))
+    log = as_logged(truth, seed=2)
+    t = np.arange(log.t.iloc[0], log.t.iloc[-1], 0.1)
+    x, y = np.interp(t, log.t, log.x), np.interp(t, log.t, log.y)
+    none = np.array([])
+    logged = run_metrics(t, x, y, 0 * t, (0.0, 0.0), 10.0, none, smooth_dt=0.1).distance_m
+    model = run_metrics(truth.t.to_numpy(), truth.x.to_numpy(), truth.y.to_numpy(), truth.a_p.to_numpy(), (0.0, 0.0),
+                        10.0, none, smooth_dt=0.1).distance_m
+    assert logged == pytest.approx(model, rel=0.05)
+    assert logged == pytest.approx(true_length, rel=0.05) and model == pytest.approx(true_length, rel=0.06)

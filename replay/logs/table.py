@@ -135,16 +135,17 @@ def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_g
     return out
 
 
-SWITCH_HOLD_S = 0.5
+LEVEL_SHARE = 0.01
 
 
 def _with_switch_instants(t_base: np.ndarray, streams: dict[str, Stream]) -> np.ndarray:
-    """The timeline plus the instants a thruster command switches to a new level after
-    holding the last one for SWITCH_HOLD_S or more (a switching law's a0 ± Δa), so that a
-    switch keeps its logged time instead of moving to the next position or heading sample:
-    at 10 Hz that is up to 0.1 s, a degree of yaw at the turning rates of a spiral. A command
-    that changes at every sample (a PD loop) adds nothing: its timing is no coarser than the
-    timeline's."""
+    """The timeline plus the instants a thruster command switches between two of its levels
+    (values it holds in at least LEVEL_SHARE of its samples: a switching law's a0 ± Δa, a
+    dead thruster's 0), so that a switch keeps its logged time instead of moving to the next
+    position or heading sample. At 10 Hz that is up to 0.1 s, a degree of yaw at a spiral's
+    turning rate, and a chattering law's one-tick pulses would vanish between two samples.
+    A command that takes a new value at every sample (a PD loop) adds nothing: its timing is
+    no coarser than the timeline's, and it would only multiply the rows."""
     extra = []
     for name in HELD:
         if name not in streams:
@@ -155,11 +156,12 @@ def _with_switch_instants(t_base: np.ndarray, streams: dict[str, Stream]) -> np.
         t, v = st.t_ns[ok], v[ok]
         if t.size < 2:
             continue
+        values, counts = np.unique(v, return_counts=True)
+        levels = values[counts >= max(LEVEL_SHARE * v.size, 3)]
         change = np.nonzero(np.diff(v) != 0)[0] + 1
-        if change.size == 0:
+        if change.size == 0 or levels.size < 2:
             continue
-        prev = np.r_[t[0], t[change[:-1]]]
-        keep = change[(t[change] - prev) >= SWITCH_HOLD_S * 1e9]
+        keep = change[np.isin(v[change], levels) & np.isin(v[change - 1], levels)]
         extra.append(t[keep])
     if not extra:
         return t_base
