@@ -15,6 +15,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares, nnls
@@ -27,7 +28,12 @@ from .errors import EstimationError, TooLittleData
 from .spiral import command_levels, wrap
 
 # Free parameters of the output-error step, as logs of their magnitudes.
-FREE = ("m_u", "m_v", "m_r", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr")
+FREE = ("m_u", "m_v", "m_r", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr", "L")
+# The yaw equation (6) divided by L: (m_r/L) r' = (m_uv/L) u v + (N_r/L) r + (N_rr/L)|r| r + F_p - F_s.
+# The yaw parameters are fitted per unit arm, so that L alone moves along the one weak
+# direction (it is felt only through the small m_uv u v term) instead of dragging three
+# others along a curved valley.
+PER_ARM = ("m_r", "N_r", "N_rr")
 SIGNS = {"X_u": -1, "X_uu": -1, "Y_v": -1, "Y_vv": -1, "N_r": -1, "N_rr": -1}
 FLOOR = {"X_u": 1e-4, "Y_v": 1e-3, "N_r": 1e-4, "X_uu": 1e-3, "Y_vv": 1e-3, "N_rr": 1e-4}
 
@@ -52,7 +58,7 @@ class Fit:
         return {
             "params": self.params.to_dict(),
             "param_stderr": self.param_stderr,
-            "scale_fixed_by": self.scale_fixed_by,  # and L, the arm, is held as geometry
+            "scale_fixed_by": self.scale_fixed_by,
             "current": {"n": self.current[0], "e": self.current[1]},
             "current_ci": {"n": list(self.current_ci[0]), "e": list(self.current_ci[1])},
             "limit_cycle": self.limit_cycle,
@@ -63,6 +69,8 @@ class Fit:
 
 @dataclass
 class Prepared:
+    """A log resampled for the fit: a regular grid, derived body velocities, noise levels."""
+
     t: np.ndarray
     x: np.ndarray
     y: np.ndarray
@@ -84,6 +92,14 @@ class Prepared:
     cmd_t: np.ndarray
     cmd_ap: np.ndarray
     cmd_as: np.ndarray
+    # grid samples with a logged position and heading within GAP_S: only these are compared
+    valid: np.ndarray
+    # ground velocity (smoothed derivative of position), for u and v under another current
+    vn: np.ndarray
+    ve: np.ndarray
+
+
+GAP_S = 2.0
 
 
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
@@ -92,19 +108,19 @@ def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray
     return savgol_filter(v, win, 3, deriv=deriv, delta=dt)
 
 
-def prepare(df: pd.DataFrame, current0=(0.0, 0.0), t_from=None, t_to=None) -> Prepared:
+def prepare(df: pd.DataFrame, t_from=None, t_to=None) -> Prepared:
     for col, role in (("x", "position"), ("y", "position"), ("psi", "heading"), ("a_p", "port")):
         if col not in df.columns:
             flag = "--topic port=TOPIC (or --topic thrusters=TOPIC)" if col == "a_p" else f"--topic {role}=TOPIC"
             raise EstimationError(f"the log has no {'thruster commands' if col == 'a_p' else role} ({col}); "
                                   f"map it with {flag} or --column {col}=COLUMN")
-    d = df
+    w = df
     if t_from is not None:
-        d = d[d.t >= t_from]
+        w = w[w.t >= t_from]
     if t_to is not None:
-        d = d[d.t <= t_to]
-    ok = np.isfinite(d.x) & np.isfinite(d.y) & np.isfinite(d.psi) & np.isfinite(d.a_p)
-    d = d[ok.to_numpy()]
+        w = w[w.t <= t_to]
+    ok = (np.isfinite(w.x) & np.isfinite(w.y) & np.isfinite(w.psi) & np.isfinite(w.a_p)).to_numpy()
+    d = w[ok]
     if len(d) < 100:
         raise TooLittleData(f"only {len(d)} samples with position, heading and command; a fit needs a few minutes")
     t0 = d.t.to_numpy()
@@ -112,30 +128,46 @@ def prepare(df: pd.DataFrame, current0=(0.0, 0.0), t_from=None, t_to=None) -> Pr
     # still); a faster log is resampled, which halves the work of a 20 Hz one.
     dt = max(float(np.median(np.diff(t0))), 0.1)
     t = np.arange(t0[0], t0[-1], dt)
+    # a grid sample inside a gap of the log (a GPS dropout) is interpolated across it, a
+    # straight line no model follows: it is simulated through but not compared
+    j = np.clip(np.searchsorted(t0, t, side="right"), 1, t0.size - 1)
+    valid = (t0[j] - t0[j - 1]) <= GAP_S
     interp = lambda c: np.interp(t, t0, d[c].to_numpy(float))  # noqa: E731
-    held = lambda c: d[c].to_numpy(float)[np.clip(np.searchsorted(t0, t, side="right") - 1, 0, None)]  # noqa: E731
     x, y = interp("x"), interp("y")
     psi = np.interp(t, t0, np.unwrap(d.psi.to_numpy(float)))
-    a_p = held("a_p")
-    a_s = np.nan_to_num(held("a_s")) if "a_s" in d.columns else np.zeros_like(a_p)
+    # commands from every row that has one, with or without a position
+    kc = np.isfinite(w.a_p.to_numpy(float))
+    tk, raw_ap = w.t.to_numpy()[kc], w.a_p.to_numpy(float)[kc]
+    raw_as = np.nan_to_num(w.a_s.to_numpy(float)[kc]) if "a_s" in w.columns else np.zeros_like(raw_ap)
+    at = np.clip(np.searchsorted(tk, t, side="right") - 1, 0, None)
+    a_p, a_s = raw_ap[at], raw_as[at]
+    change = np.r_[True, (np.diff(raw_ap) != 0) | (np.diff(raw_as) != 0)]
     win = 2.5
     xs, ys, ps = _sg(x, dt, win), _sg(y, dt, win), _sg(psi, dt, win)
-    sigma_pos = float(np.sqrt(np.mean(np.r_[x - xs, y - ys] ** 2))) * 1.15 + 0.02
-    sigma_psi = float(np.sqrt(np.mean((psi - ps) ** 2))) * 1.15 + math.radians(0.2)
-    xd, yd = _sg(x, dt, win, 1) - current0[0], _sg(y, dt, win, 1) - current0[1]
+    sigma_pos = float(np.sqrt(np.mean(np.r_[(x - xs)[valid], (y - ys)[valid]] ** 2))) * 1.15 + 0.02
+    sigma_psi = float(np.sqrt(np.mean((psi - ps)[valid] ** 2))) * 1.15 + math.radians(0.2)
+    vn, ve = _sg(x, dt, win, 1), _sg(y, dt, win, 1)
     r = _sg(psi, dt, win, 1)
-    c, s = np.cos(ps), np.sin(ps)
     measured = "u" in d.columns and "v" in d.columns and np.isfinite(d.u).mean() > 0.8
     if measured:
         u, v = _sg(interp("u"), dt, 1.0), _sg(interp("v"), dt, 1.0)
     else:
-        u, v = c * xd + s * yd, -s * xd + c * yd
+        c, s = np.cos(ps), np.sin(ps)
+        u, v = c * vn + s * ve, -s * vn + c * ve
     du, dv, dr = _sg(u, dt, 1.5, 1), _sg(v, dt, 1.5, 1), _sg(r, dt, 1.5, 1)
-    raw_ap = d.a_p.to_numpy(float)
-    raw_as = np.nan_to_num(d.a_s.to_numpy(float)) if "a_s" in d.columns else np.zeros_like(raw_ap)
-    change = np.r_[True, (np.diff(raw_ap) != 0) | (np.diff(raw_as) != 0)]
     return Prepared(t, x, y, psi, a_p, a_s, u, v, r, du, dv, dr, dt, sigma_pos, sigma_psi, measured,
-                    t0[change], raw_ap[change], raw_as[change])
+                    tk[change], raw_ap[change], raw_as[change], valid, vn, ve)
+
+
+def with_current(p: Prepared, current: tuple[float, float]) -> Prepared:
+    """`p` with its derived body velocities relative to the water under `current` (N, E)."""
+    if p.measured_uv or current == (0.0, 0.0):
+        return p
+    ps = _sg(p.psi, p.dt, 2.5)
+    c, s = np.cos(ps), np.sin(ps)
+    vn, ve = p.vn - current[0], p.ve - current[1]
+    u, v = c * vn + s * ve, -s * vn + c * ve
+    return dataclasses.replace(p, u=u, v=v, du=_sg(u, p.dt, 1.5, 1), dv=_sg(v, p.dt, 1.5, 1))
 
 
 def equation_error(p: Prepared, K: float) -> VehicleParams:
@@ -163,197 +195,227 @@ def equation_error(p: Prepared, K: float) -> VehicleParams:
                          N_rr=-max(dnrr, FLOOR["N_rr"]))
 
 
-def _align(sx, sy, sp, ox, oy, op, tt, cur, sigma_pos, sigma_psi):
-    """Residuals (north, east, heading) of simulated paths through the water (sx, sy, sp;
-    segments by samples) against observed ones, after each segment's best rigid motion:
-    2-D Procrustes with the heading residuals in the same weighted least-squares sense, the
-    current's drift cur*tt (fixed in the world frame) added after the rotation."""
-    ax, ay = sx - sx.mean(axis=1, keepdims=True), sy - sy.mean(axis=1, keepdims=True)
-    dt_c = tt - tt.mean(axis=1, keepdims=True)
-    bx = ox - ox.mean(axis=1, keepdims=True) - cur[0] * dt_c
-    by = oy - oy.mean(axis=1, keepdims=True) - cur[1] * dt_c
+@numba.njit(cache=True, fastmath=False)
+def _align(sx, sy, sp, ox, oy, op, tt, cn, ce, sigma_pos, sigma_psi, w):  # pragma: no cover (compiled)
+    """Residuals of simulated paths through the water (sx, sy, sp: segments x samples)
+    against the observed ones, after each segment's best rigid motion: 2-D Procrustes with
+    the heading residuals in the same weighted least-squares sense, the current's drift
+    (cn, ce) * tt, fixed in the world frame, added after the rotation. Samples of weight
+    w = 0 (inside a gap of the log) take no part and get zero residuals. Returns
+    (segments, 3, samples): north, east [m] and heading [rad], unweighted.
+
+    Compiled because it runs once per residual vector, a dozen times per Jacobian, and
+    in numpy its twenty passes over the arrays cost more than the simulation itself."""
+    n_seg, n = sx.shape
+    out = np.zeros((n_seg, 3, n))
     wp, wh = 1.0 / sigma_pos**2, 1.0 / sigma_psi**2
-    e = wrap(sp - op)
-    sc = np.sum(ax * bx + ay * by, axis=1) * wp
-    ss = np.sum(ax * by - ay * bx, axis=1) * wp
-    th = np.arctan2(ss, sc)
-    n = e.shape[1]
-    for _ in range(4):  # Newton on f(th) = -2(sc cos th + ss sin th) + wh sum (th + e)^2
-        g = 2 * (sc * np.sin(th) - ss * np.cos(th)) + 2 * wh * (n * th + e.sum(axis=1))
-        h = 2 * (sc * np.cos(th) + ss * np.sin(th)) + 2 * wh * n
-        th = th - g / np.where(h > 0, h, 1.0)
-    c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
-    return (c * ax - s_ * ay) - bx, (s_ * ax + c * ay) - by, wrap(e + th[:, None])
+    two_pi = 2.0 * np.pi
+    for k in range(n_seg):
+        sw = msx = msy = mox = moy = mtt = 0.0
+        for j in range(n):
+            wj = w[k, j]
+            sw += wj
+            msx += wj * sx[k, j]
+            msy += wj * sy[k, j]
+            mox += wj * ox[k, j]
+            moy += wj * oy[k, j]
+            mtt += wj * tt[k, j]
+        sw = max(sw, 1.0)
+        msx /= sw
+        msy /= sw
+        mox /= sw
+        moy /= sw
+        mtt /= sw
+        sc = ss = es = 0.0
+        for j in range(n):
+            wj = w[k, j]
+            ax, ay = sx[k, j] - msx, sy[k, j] - msy
+            dtc = tt[k, j] - mtt
+            bx, by = ox[k, j] - mox - cn * dtc, oy[k, j] - moy - ce * dtc
+            sc += wj * (ax * bx + ay * by)
+            ss += wj * (ax * by - ay * bx)
+            e = sp[k, j] - op[k, j]
+            e -= two_pi * np.rint(e / two_pi)
+            es += wj * e
+        sc *= wp
+        ss *= wp
+        th = np.arctan2(ss, sc)
+        for _ in range(4):  # Newton on f(th) = -2(sc cos th + ss sin th) + wh sum w (th + e)^2
+            g = 2 * (sc * np.sin(th) - ss * np.cos(th)) + 2 * wh * (sw * th + es)
+            h = 2 * (sc * np.cos(th) + ss * np.sin(th)) + 2 * wh * sw
+            th = th - g / (h if h > 0 else 1.0)
+        c, s_ = np.cos(th), np.sin(th)
+        for j in range(n):
+            wj = w[k, j]
+            if wj == 0.0:
+                continue
+            ax, ay = sx[k, j] - msx, sy[k, j] - msy
+            dtc = tt[k, j] - mtt
+            bx, by = ox[k, j] - mox - cn * dtc, oy[k, j] - moy - ce * dtc
+            e = sp[k, j] - op[k, j] + th
+            e -= two_pi * np.rint(e / two_pi)
+            out[k, 0, j] = wj * ((c * ax - s_ * ay) - bx)
+            out[k, 1, j] = wj * ((s_ * ax + c * ay) - by)
+            out[k, 2, j] = wj * e
+    return out
 
 
 class _Problem:
-    """Residuals of the output-error fit: one open-loop run of the logged commands through the
-    whole log, compared with the log segment by segment after each segment's best rigid motion.
+    """Residuals of the output-error fit for parameters theta = (log |p| for p in FREE,
+    the yaw ones per unit arm, L left out when it is held; the current N and E [m/s]; the
+    command delay [s]), on segments of the log, each compared
+    after its best rigid motion (`_align`).
+
+    Subclasses say how the paths through the water are simulated (`water_paths`); the
+    current enters the kinematics (1)-(2) only, so it is added after the simulation and
+    costs no run of its own, here or in the Jacobian."""
+
+    def __init__(self, p: Prepared, K: float, idx: np.ndarray, arm: float | None = None):
+        self.p, self.K, self.arm = p, K, arm
+        self.free = FREE if arm is None else tuple(n for n in FREE if n != "L")
+        g = len(self.free)
+        self.CURRENT = slice(g, g + 2)
+        self.idx = idx  # (segments, samples): the compared samples, indices into p.t
+        self.obs_x, self.obs_y, self.obs_psi = p.x[idx], p.y[idx], p.psi[idx]
+        self.tt = p.t[idx] - p.t[idx[:, :1]]
+        self.w = p.valid[idx].astype(float)
+        self.inv_sigma = np.array([1 / p.sigma_pos, 1 / p.sigma_pos, 1 / p.sigma_psi])[None, :, None]
+
+    def theta0(self, vp: VehicleParams, cur: tuple[float, float]) -> np.ndarray:
+        logs = {n: math.log(abs(getattr(vp, n))) for n in FREE}
+        if self.arm is not None:
+            logs["L"] = math.log(self.arm)
+        for n in PER_ARM:
+            logs[n] -= logs["L"]
+        return np.r_[[logs[n] for n in self.free], cur[0], cur[1], 0.0]
+
+    def unpack(self, th: np.ndarray) -> tuple[VehicleParams, tuple[float, float], float]:
+        logs = dict(zip(self.free, th[:len(self.free)]))
+        if self.arm is not None:
+            logs["L"] = math.log(self.arm)
+        for n in PER_ARM:
+            logs[n] = logs[n] + logs["L"]
+        vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in logs.items()}
+        g = len(self.free)
+        return VehicleParams(K=self.K, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
+
+    def log_params_jacobian(self) -> np.ndarray:
+        """d log|p| / d theta for p in self.free (rows) over theta's parameter part."""
+        G = np.eye(len(self.free))
+        if "L" in self.free:
+            for n in PER_ARM:
+                G[self.free.index(n), self.free.index("L")] = 1.0
+        return G
+
+    def model(self, th: np.ndarray) -> tuple[VehicleParams, CommandLaw]:
+        params, _, delay = self.unpack(th)
+        return params, CommandLaw(self.p.cmd_t - delay, self.p.cmd_ap, self.p.cmd_as)
+
+    def _batch(self, scenarios: list[Scenario], duration: float) -> np.ndarray:
+        return simulate_batch(scenarios, duration, controller_rate=None, dt=min(0.1, self.p.dt),
+                              output_rate=1.0 / self.p.dt, max_events=1).out
+
+    def water_paths(self, thetas: list[np.ndarray]) -> np.ndarray:
+        """(len(thetas), 3, segments, samples), C-contiguous: simulated x, y, psi with no
+        current."""
+        raise NotImplementedError
+
+    def aligned(self, path: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
+        """Unweighted residuals (segments, 3, samples): north, east [m], heading [rad], of
+        one run's path (3, segments, samples)."""
+        return _align(path[0], path[1], path[2], self.obs_x, self.obs_y, self.obs_psi, self.tt,
+                      float(cur[0]), float(cur[1]), self.p.sigma_pos, self.p.sigma_psi, self.w)
+
+    def residuals_from(self, path: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
+        r = (self.aligned(path, cur) * self.inv_sigma).ravel()
+        return np.where(np.isfinite(r), r, 1e3)
+
+    def fun(self, th):
+        return self.residuals_from(self.water_paths([th])[0], self.unpack(th)[1])
+
+    def jac(self, th):
+        """Forward differences, every perturbed run in one parallel batch (the current's
+        columns reuse the unperturbed run: it enters after the simulation)."""
+        steps = 1e-4 * np.maximum(1.0, np.abs(th))
+        steps[-1] = 2e-3  # command delay [s]
+        cur_i = range(th.size)[self.CURRENT]
+        sim_i = [i for i in range(th.size) if i not in cur_i]
+        eye = np.eye(th.size)
+        paths = self.water_paths([th] + [th + eye[i] * steps[i] for i in sim_i])
+        cur = self.unpack(th)[1]
+        base = self.residuals_from(paths[0], cur)
+        J = np.empty((base.size, th.size))
+        for k, i in enumerate(sim_i):
+            J[:, i] = (self.residuals_from(paths[k + 1], cur) - base) / steps[i]
+        for i in cur_i:
+            J[:, i] = (self.residuals_from(paths[0], self.unpack(th + eye[i] * steps[i])[1]) - base) / steps[i]
+        return np.where(np.isfinite(J), J, 0.0)
+
+
+class _WholeLog(_Problem):
+    """One open-loop run of the logged commands through the whole log, cut into segments.
 
     The body velocities (u, v, r) of (4)-(6) depend on the commands alone, not on where the
     vehicle is or where it points, and they forget their initial value within seconds. So
     they are simulated once through the whole log from its first state: no segment starts
-    from a velocity derived from noisy positions (which biased the drift, and so V_f). What
-    the integration of a slightly wrong model accumulates, the pose, is taken out per
-    segment: the optimal translation and rotation of the path through the water (2-D
-    Procrustes, with the heading residuals in the same least-squares sense), in closed form.
-    The current's drift is fixed in the world frame and is added after the rotation."""
+    from a velocity derived from noisy positions (which biased the drift, and so V_f, by
+    2-6 %). What the integration of a slightly wrong model accumulates, the pose, is taken
+    out per segment by the rigid motion."""
 
-    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float = MEDUSA.L):
-        self.p, self.K, self.arm = p, K, arm
-        span = float(p.t[-1] - p.t[0])
-        self.burn = int(round(burn_s / p.dt))  # the first state's error dies out in the burn
-        usable = span - burn_s
-        n_seg = int(usable // segment_s)
-        if n_seg < 1:
-            n_seg, segment_s = 1, usable
-        self.segment_s = segment_s
-        self.n_t = p.t.size
-        self.i0 = self.burn + int(round(segment_s / p.dt)) * np.arange(n_seg)
-        n_len = int(round(segment_s / p.dt))
-        self.idx = np.clip(self.i0[:, None] + np.arange(n_len)[None, :], 0, self.n_t - 1)
-        self.obs_x, self.obs_y, self.obs_psi = p.x[self.idx], p.y[self.idx], p.psi[self.idx]
-        self.tt = p.t[self.idx] - p.t[self.idx[:, :1]]
-        self.cmd_t, self.cmd_ap, self.cmd_as = p.cmd_t, p.cmd_ap, p.cmd_as
+    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float | None = None):
+        burn = int(round(burn_s / p.dt))  # the first state's error dies out in the burn
+        usable = float(p.t[-1] - p.t[0]) - burn_s
+        n_len = max(int(round(min(segment_s, usable) / p.dt)), 2)
+        n_seg = max(int(usable // segment_s), 1)
+        i0 = burn + n_len * np.arange(n_seg)
+        super().__init__(p, K, np.clip(i0[:, None] + np.arange(n_len)[None, :], 0, p.t.size - 1), arm)
         self.nu0 = (float(p.u[0]), float(p.v[0]), float(p.r[0]))
 
-    N_GLOBAL = len(FREE) + 3  # parameters, current (N, E), command delay
-    CURRENT = slice(len(FREE), len(FREE) + 2)
-
-    def theta0(self, vp: VehicleParams, cur: tuple[float, float]) -> np.ndarray:
-        return np.r_[[math.log(abs(getattr(vp, n))) for n in FREE], cur[0], cur[1], 0.0]
-
-    def unpack(self, th: np.ndarray) -> tuple[VehicleParams, tuple[float, float], float]:
-        vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in zip(FREE, th[:len(FREE)])}
-        g = len(FREE)
-        return VehicleParams(K=self.K, L=self.arm, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
-
-    def scenario(self, th: np.ndarray) -> Scenario:
-        params, _, delay = self.unpack(th)
-        law = CommandLaw(self.cmd_t - delay, self.cmd_ap, self.cmd_as)
-        return Scenario(params, law, start=(0.0, 0.0, float(self.p.psi[0])), nu0=self.nu0, t0=float(self.p.t[0]))
-
-    def aligned(self, out: np.ndarray, cur: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unweighted residuals (north, east, heading), each (segments, samples), of the
-        whole-log run `out` (samples, columns) after each segment's best rigid motion."""
-        return _align(out[self.idx, 1], out[self.idx, 2], out[self.idx, 3], self.obs_x, self.obs_y, self.obs_psi,
-                      self.tt, cur, self.p.sigma_pos, self.p.sigma_psi)
-
-    def residuals_from(self, out: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
-        rx, ry, rp = self.aligned(out, cur)
-        r = np.concatenate([rx / self.p.sigma_pos, ry / self.p.sigma_pos, rp / self.p.sigma_psi], axis=1).ravel()
-        return np.where(np.isfinite(r), r, 1e3)
-
-    def run(self, thetas: list[np.ndarray]) -> np.ndarray:
-        """Whole-log runs, (len(thetas), samples, columns), in one parallel batch."""
-        res = simulate_batch([self.scenario(th) for th in thetas], float(self.p.t[-1] - self.p.t[0]),
-                             controller_rate=None, dt=min(0.1, self.p.dt), output_rate=1.0 / self.p.dt, max_events=1)
-        out = res.out[:, :self.n_t]
-        if out.shape[1] < self.n_t:  # the grid's last sample fell just short: hold it
-            out = np.concatenate([out, np.repeat(out[:, -1:], self.n_t - out.shape[1], axis=1)], axis=1)
-        return out
-
-    def fun(self, th):
-        return self.residuals_from(self.run([th])[0], self.unpack(th)[1])
-
-    def jac(self, th):
-        """Forward differences, every perturbed run in one parallel batch (the current needs
-        no run of its own: it enters after the simulation)."""
-        steps = 1e-4 * np.maximum(1.0, np.abs(th))
-        steps[-1] = 2e-3  # command delay [s]
-        cur_i = set(range(th.size)[self.CURRENT])
-        sim_i = [i for i in range(th.size) if i not in cur_i]
-        thetas = [th] + [th + np.eye(th.size)[i] * steps[i] for i in sim_i]
-        outs = self.run(thetas)
-        cur = self.unpack(th)[1]
-        base = self.residuals_from(outs[0], cur)
-        J = np.empty((base.size, th.size))
-        for k, i in enumerate(sim_i):
-            J[:, i] = (self.residuals_from(outs[k + 1], cur) - base) / steps[i]
-        for i in cur_i:
-            c2 = self.unpack(th + np.eye(th.size)[i] * steps[i])[1]
-            J[:, i] = (self.residuals_from(outs[0], c2) - base) / steps[i]
-        return np.where(np.isfinite(J), J, 0.0)
+    def water_paths(self, thetas):
+        scen = []
+        for th in thetas:
+            params, law = self.model(th)
+            scen.append(Scenario(params, law, start=(0.0, 0.0, float(self.p.psi[0])), nu0=self.nu0, t0=float(self.p.t[0])))
+        out = self._batch(scen, float(self.p.t[-1] - self.p.t[0]))
+        n_t = self.p.t.size
+        if out.shape[1] < n_t:  # the grid's last sample fell just short: hold it
+            out = np.concatenate([out, np.repeat(out[:, -1:], n_t - out.shape[1], axis=1)], axis=1)
+        return np.ascontiguousarray(out[:, :, 1:4].transpose(0, 2, 1)[:, :, self.idx])
 
 
-class _RestartProblem:
-    """Short segments, each started from the logged state: the basin finder."""
+class _Restarts(_Problem):
+    """Short segments, each simulated from the logged state at its start (smoothed position
+    and heading, derived velocities), its first burn_s seconds not compared: the widest
+    basin, but the start velocities carry the position noise."""
 
-    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float = MEDUSA.L):
-        self.p, self.K, self.arm = p, K, arm
+    def __init__(self, p: Prepared, K: float, segment_s: float, burn_s: float, arm: float | None = None):
         n_seg = int((p.t[-1] - p.t[0]) // segment_s)
         if n_seg < 1:
             n_seg, segment_s = 1, float(p.t[-1] - p.t[0])
-        self.segment_s = segment_s
-        self.starts = p.t[0] + segment_s * np.arange(n_seg)
-        self.i0 = np.searchsorted(p.t, self.starts)
+        self.i0 = np.searchsorted(p.t, p.t[0] + segment_s * np.arange(n_seg))
         self.n_out = int(round(segment_s / p.dt))
         self.burn = int(round(burn_s / p.dt))
-        idx = self.i0[:, None] + np.arange(self.n_out + 1)[None, :]
-        self.idx = np.clip(idx, 0, p.t.size - 1)
-        self.obs_x, self.obs_y, self.obs_psi = p.x[self.idx], p.y[self.idx], p.psi[self.idx]
-        self.cmd_t, self.cmd_ap, self.cmd_as = p.cmd_t, p.cmd_ap, p.cmd_as
-        ps = _sg(p.psi, p.dt, 2.5)
-        self.start_state = [(float(_sg(p.x, p.dt, 2.5)[i]), float(_sg(p.y, p.dt, 2.5)[i]), float(ps[i])) for i in self.i0]
-        self.start_nu = [(float(p.u[i]), float(p.v[i]), float(p.r[i])) for i in self.i0]
+        idx = self.i0[:, None] + np.arange(self.burn, self.n_out + 1)[None, :]
+        super().__init__(p, K, np.clip(idx, 0, p.t.size - 1), arm)
+        xs, ys, ps = _sg(p.x, p.dt, 2.5), _sg(p.y, p.dt, 2.5), _sg(p.psi, p.dt, 2.5)
+        self.starts = [((float(xs[i]), float(ys[i]), float(ps[i])), (float(p.u[i]), float(p.v[i]), float(p.r[i])))
+                       for i in self.i0]
 
-    N_GLOBAL = len(FREE) + 3  # parameters, current (N, E), command delay
-
-    def theta0(self, vp: VehicleParams, cur: tuple[float, float]) -> np.ndarray:
-        return np.r_[[math.log(abs(getattr(vp, n))) for n in FREE], cur[0], cur[1], 0.0]
-
-    def unpack(self, th: np.ndarray) -> tuple[VehicleParams, tuple[float, float], float]:
-        vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in zip(FREE, th[:len(FREE)])}
-        g = len(FREE)
-        return VehicleParams(K=self.K, L=self.arm, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
-
-    def scenarios(self, th: np.ndarray) -> list[Scenario]:
-        params, cur, delay = self.unpack(th)
-        law = CommandLaw(self.cmd_t - delay, self.cmd_ap, self.cmd_as)
-        return [Scenario(params, law, start=s0, nu0=nu, current=cur, t0=float(self.p.t[i]))
-                for s0, nu, i in zip(self.start_state, self.start_nu, self.i0)]
-
-    def residuals_from(self, out: np.ndarray, cur: tuple[float, float]) -> np.ndarray:
-        """As _Problem's, each segment's simulation (which carries the current) re-expressed
-        as the path through the water first."""
-        sl = slice(self.burn, None)
-        tt = out[:, sl, 0] - out[:, sl.start:sl.start + 1, 0]
-        water = out[:, sl].copy()
-        water[:, :, 1] -= cur[0] * tt
-        water[:, :, 2] -= cur[1] * tt
-        rx, ry, rp = _align(water[:, :, 1], water[:, :, 2], water[:, :, 3], self.obs_x[:, sl], self.obs_y[:, sl],
-                            self.obs_psi[:, sl], tt, cur, self.p.sigma_pos, self.p.sigma_psi)
-        r = np.concatenate([rx / self.p.sigma_pos, ry / self.p.sigma_pos, rp / self.p.sigma_psi], axis=1).ravel()
-        return np.where(np.isfinite(r), r, 1e3)
-
-    def run(self, thetas: list[np.ndarray]) -> np.ndarray:
-        sc = [s for th in thetas for s in self.scenarios(th)]
-        res = simulate_batch(sc, self.n_out * self.p.dt, controller_rate=None, dt=min(0.1, self.p.dt),
-                             output_rate=1.0 / self.p.dt, max_events=1)
-        k = len(self.i0)
-        return res.out.reshape(len(thetas), k, res.out.shape[1], res.out.shape[2])
-
-    def fun(self, th):
-        return self.residuals_from(self.run([th])[0], self.unpack(th)[1])
-
-    def jac(self, th):
-        """Forward differences, every perturbed run in one parallel batch."""
-        steps = 1e-4 * np.maximum(1.0, np.abs(th))
-        steps[-1] = 2e-3  # command delay [s]
-        thetas = [th] + [th + np.eye(th.size)[i] * steps[i] for i in range(th.size)]
-        outs = self.run(thetas)
-        base = self.residuals_from(outs[0], self.unpack(th)[1])
-        J = np.empty((base.size, th.size))
-        for i in range(th.size):
-            J[:, i] = (self.residuals_from(outs[i + 1], self.unpack(thetas[i + 1])[1]) - base) / steps[i]
-        return np.where(np.isfinite(J), J, 0.0)
+    def water_paths(self, thetas):
+        scen = []
+        for th in thetas:
+            params, law = self.model(th)
+            scen += [Scenario(params, law, start=s0, nu0=nu, t0=float(self.p.t[i])) for (s0, nu), i in zip(self.starts, self.i0)]
+        out = self._batch(scen, self.n_out * self.p.dt)
+        out = out.reshape(len(thetas), len(self.i0), out.shape[1], out.shape[2])
+        return np.ascontiguousarray(out[:, :, self.burn:self.n_out + 1, 1:4].transpose(0, 3, 1, 2))
 
 
 GROUPS = {"surge": ("m_u", "X_u", "X_uu"), "sway": ("m_v", "Y_v", "Y_vv"), "yaw": ("m_r", "N_r", "N_rr")}
 FACTORS = (0.5, 0.71, 1.0, 1.41, 2.0)
 
 
-def _grid_starts(short: "_Problem", candidates: list[VehicleParams], cur0, keep: int = 2) -> list[np.ndarray]:
+def _grid_starts(short: _Problem, candidates: list[VehicleParams], cur0, keep: int = 2) -> list[np.ndarray]:
     """Starting points for the output error: each candidate with its surge, sway and yaw
     parameter groups scaled by factors of 0.5 to 2 (125 variants, costed in one batch);
     the `keep` cheapest. A vehicle far from MEDUSA otherwise lands in a wrong minimum."""
@@ -366,18 +428,18 @@ def _grid_starts(short: "_Problem", candidates: list[VehicleParams], cur0, keep:
             th = base.copy()
             for f, names in zip(fs, GROUPS.values()):
                 for n in names:
-                    th[FREE.index(n)] += math.log(f)
+                    th[short.free.index(n)] += math.log(f)
             thetas.append(th)
     costs = []
     for i in range(0, len(thetas), 64):
-        outs = short.run(thetas[i:i + 64])
-        for th, out in zip(thetas[i:i + 64], outs):
-            costs.append(float(np.sum(short.residuals_from(out, short.unpack(th)[1]) ** 2)))
+        paths = short.water_paths(thetas[i:i + 64])
+        for th, path in zip(thetas[i:i + 64], paths):
+            costs.append(float(np.sum(short.residuals_from(path, short.unpack(th)[1]) ** 2)))
     order = np.argsort(costs)
     return [thetas[i] for i in order[:keep]]
 
 
-def _initial_current(df, p: Prepared) -> tuple[float, float]:
+def _initial_current(p: Prepared) -> tuple[float, float]:
     phases = constant_phases(p.t, p.a_p, p.a_s)
     if phases:
         c = current_from_circles(p.t, p.x, p.y, p.psi, phases)
@@ -387,13 +449,12 @@ def _initial_current(df, p: Prepared) -> tuple[float, float]:
 
 
 def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float = 120.0, burn_s: float = 3.0,
-        t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float = MEDUSA.L) -> Fit:
+        t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float | None = None) -> Fit:
     """Fit VehicleParams, a constant current (V_N, V_E) and the command delay to a log.
 
-    The thruster arm L [m] is geometry and is held at `arm`: with K fixed, L scales the
-    torque, and (6) is all but unchanged when L, m_r, N_r and N_rr scale together (only the
-    small m_uv u v term tells them apart), so freeing L only lets the fit wander along that
-    valley. A wrong L is absorbed by m_r, N_r, N_rr with nearly the same trajectories."""
+    The thruster arm L is fitted (it is felt only through the m_uv u v term of (6), so it is
+    the least well determined parameter; the yaw parameters are fitted per unit arm so that
+    it moves alone), or held at `arm` [m] when the geometry is known."""
     fix = dict(fix or {"K": MEDUSA.K})
     if len(fix) != 1:
         raise EstimationError("fix exactly one parameter to set the scale, e.g. K=0.0036")
@@ -404,15 +465,18 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     warnings: list[str] = []
     K = MEDUSA.K
     p0 = prepare(df, t_from=t_from, t_to=t_to)
-    cur0 = _initial_current(df, p0)
-    p = prepare(df, current0=cur0, t_from=t_from, t_to=t_to) if cur0 != (0.0, 0.0) else p0
+    cur0 = _initial_current(p0)
+    p = with_current(p0, cur0)
     levels = command_levels(p.a_p[p.a_s == 0]) if np.any(p.a_s == 0) else None
     if levels is None and np.ptp(p.a_p) == 0:
         warnings.append("the command never changes: only a turning circle is excited, the fit is poorly determined")
-    prob = _Problem(p, K, segment_s, burn_s, arm)
-    candidates = [dataclasses.replace(initial or MEDUSA, L=arm)]
+    if arm is not None and not (arm > 0 and math.isfinite(arm)):
+        raise EstimationError(f"--arm {arm}: the thruster arm is a positive length in metres")
+    prob = _WholeLog(p, K, segment_s, burn_s, arm)
+    start = initial or MEDUSA
+    candidates = [start if arm is None else dataclasses.replace(start, L=arm)]
     try:
-        candidates.append(dataclasses.replace(equation_error(p, K), L=arm))
+        candidates.append(dataclasses.replace(equation_error(p, K), L=arm if arm is not None else start.L))
     except (ArithmeticError, ValueError) as exc:
         warnings.append(f"equation-error step failed ({exc}); started from MEDUSA's parameters")
 
@@ -424,8 +488,8 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     #    bias), which moves the fit little and so converges quickly;
     # 3. long segments of that run, which resolve the slow drift, and so the current and
     #    the limit cycle, from the better of the two candidates.
-    restart = _RestartProblem(p, K, min(20.0, segment_s), burn_s, arm)
-    short = _Problem(p, K, min(20.0, segment_s), burn_s, arm)
+    restart = _Restarts(p, K, min(20.0, segment_s), burn_s, arm)
+    short = _WholeLog(p, K, min(20.0, segment_s), burn_s, arm)
     starts = _grid_starts(restart, candidates, cur0)
     try:
         best = None
@@ -452,7 +516,10 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     except np.linalg.LinAlgError:
         cov = np.full((n, n), np.inf)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
-    stderr = {name: abs(getattr(params, name)) * float(se[i]) for i, name in enumerate(FREE)}
+    g = len(prob.free)
+    G = prob.log_params_jacobian()
+    se_log = np.sqrt(np.clip(np.diag(G @ cov[:g, :g] @ G.T), 0, None))
+    stderr = {name: abs(getattr(params, name)) * float(se_log[i]) for i, name in enumerate(prob.free)}
     # Fix the scale by the chosen parameter (all but L scale together); K = 0.0036 is the fit's own.
     scale = abs(fix_value / getattr(params, fix_name))  # damping may be given by magnitude
     if scale != 1.0:
@@ -460,22 +527,21 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         stderr = {k: v * scale for k, v in stderr.items()}
     stderr["K"] = 0.0
     stderr[fix_name] = 0.0
-    stderr["L"] = 0.0
+    stderr.setdefault("L", 0.0)  # held
     from scipy.stats import t as student
 
     q = float(student.ppf(0.975, max(m - n, 1)))
-    g = len(FREE)
     cn_se, ce_se = float(se[g]), float(se[g + 1])
-    poorly = [k for k in FREE if k != fix_name and stderr.get(k, 0) > 0.5 * abs(getattr(params, k))]
+    poorly = [k for k in prob.free if k != fix_name and stderr.get(k, 0) > 0.5 * abs(getattr(params, k))]
     if poorly:
         warnings.append("the log does not excite the model enough to identify " + ", ".join(poorly) +
                         " (standard error above half the value); the limit cycle may still be well determined")
     # NRMSE per channel, after each segment's rigid motion (the residuals the fit minimised).
-    aligned = prob.aligned(prob.run([sol.x])[0], cur)
+    aligned = prob.aligned(prob.water_paths([sol.x])[0], cur)
     nrmse = {}
-    for name, e, obs in (("x", aligned[0], prob.obs_x), ("y", aligned[1], prob.obs_y), ("psi", aligned[2], None)):
-        rng = float(np.ptp(obs)) if obs is not None else 2 * math.pi
-        nrmse[name] = float(np.sqrt(np.mean(e**2)) / rng) if rng > 0 else math.nan
+    for name, e, obs in (("x", aligned[:, 0], prob.obs_x), ("y", aligned[:, 1], prob.obs_y), ("psi", aligned[:, 2], None)):
+        rng = float(np.ptp(obs[prob.w > 0])) if obs is not None else 2 * math.pi
+        nrmse[name] = float(np.sqrt(np.sum(e**2) / max(prob.w.sum(), 1)) / rng) if rng > 0 else math.nan
     lc_json, radius = None, None
     if levels is not None and levels.lo > 0:
         try:
@@ -493,5 +559,5 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         params=params, param_stderr=stderr, scale_fixed_by={fix_name: fix_value},
         current=cur, current_ci=((cur[0] - q * cn_se, cur[0] + q * cn_se), (cur[1] - q * ce_se, cur[1] + q * ce_se)),
         command_delay=delay, limit_cycle=lc_json, turning_radius=radius, nrmse=nrmse, converged=bool(sol.success),
-        message=str(sol.message), segments=len(prob.i0), warnings=warnings,
+        message=str(sol.message), segments=len(prob.idx), warnings=warnings,
     )

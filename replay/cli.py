@@ -337,10 +337,12 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
 @click.option("--from", "t_from", type=float, default=None, help="Start of the window [s].")
 @click.option("--to", "t_to", type=float, default=None, help="End of the window [s].")
 @click.option("--segment", type=float, default=120.0, show_default=True, help="Re-simulation segment length [s].")
+@click.option("--arm", type=float, default=None, metavar="M",
+              help="Hold the thruster arm L at M metres (the geometry, when known); default: fitted.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the model as JSON.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, fix, t_from, t_to, segment,
-        output, as_json):
+        arm, output, as_json):
     """Fit the vehicle's model and the current to a log (equation error, then output error)."""
     from estimators.fit import fit as run_fit
 
@@ -357,9 +359,11 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
     out = check_output(output, (".json",))[0] if output else None
     if not segment > 10:
         raise BadInputError(f"--segment: must be longer than 10 s, got {segment}")
+    if arm is not None and not (arm > 0 and math.isfinite(arm)):
+        raise BadInputError(f"--arm: the thruster arm is a positive length in metres, got {arm}")
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
-    f = _estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to)
+    f = _estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to, arm=arm)
     if out is not None:
         with atomic_path(out) as tmp:
             tmp.write_text(json.dumps({"params": f.params.to_dict(), "fit": f.to_json()}, indent=2) + "\n")

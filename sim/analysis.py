@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import root
 
-from .laws import DirectionLaw
+from .laws import ConstantLaw, DirectionLaw
 from .params import VehicleParams
 from .simulate import DEFAULT_CONTROLLER_RATE, DEFAULT_DT, simulate
 
@@ -33,7 +33,8 @@ class Equilibrium:
 
 
 def equilibrium(params: VehicleParams, a0: float) -> Equilibrium:
-    """Solve (7)-(9) for the steady state under a constant port command a0 (a_s = 0)."""
+    """Solve (7)-(9) for the steady state under a constant port command a0 (a_s = 0): the
+    one the vehicle settles into from rest."""
     p = params
     F = p.K * abs(a0) * a0
     if F == 0:
@@ -60,10 +61,24 @@ def equilibrium(params: VehicleParams, a0: float) -> Equilibrium:
     u0 = sgn * quad_root(-p.X_u, -p.X_uu, abs(F))
     r0 = sgn * quad_root(-p.N_r, -p.N_rr, p.L * abs(F))
     v0 = -sgn * quad_root(-p.Y_v, -p.Y_vv, p.m_u * abs(u0 * r0))
+    scale = np.array([abs(F), abs(F), p.L * abs(F)])
+
+    def solved(z) -> bool:  # converged to rounding, whatever the solver's own tolerance said
+        return bool(np.all(np.isfinite(z)) and np.all(np.abs(residual(z)) <= 1e-9 * scale))
+
     sol = root(residual, [u0, v0, r0], method="hybr", options={"xtol": 1e-13})
-    if not sol.success or not np.all(np.isfinite(sol.x)):
-        raise ArithmeticError(f"equilibrium (7)-(9) did not converge for a0={a0}: {sol.message}")
-    u, v, r = (float(z) for z in sol.x)
+    z = sol.x
+    if not solved(z) or z[0] * sgn <= 0 or z[2] * sgn <= 0:
+        # hybr can stall on a model with a nearly vanishing drag term, or land on another
+        # root of (7)-(9) (one turning against the thrusters' torque, which the vehicle
+        # never reaches from rest): Levenberg-Marquardt from the steady state of the ODE
+        # itself, the vehicle run at a0 until it settles
+        tr = simulate(params, ConstantLaw(a0), duration=200.0, output_rate=1.0, controller_rate=None)
+        z0 = [float(tr.u.iloc[-1]), float(tr.v.iloc[-1]), float(tr.r.iloc[-1])]
+        z = root(residual, z0, method="lm", options={"xtol": 1e-15, "ftol": 1e-15}).x
+        if not solved(z):
+            raise ArithmeticError(f"equilibrium (7)-(9) did not converge for a0={a0}: {sol.message}")
+    u, v, r = (float(c) for c in z)
     return Equilibrium(a0, u, v, r)
 
 

@@ -1,7 +1,9 @@
 """Sensor models that turn a simulated trajectory into what a vehicle would log.
 
-GPS (rate, noise, dropouts), compass (rate, noise), an optional DVL (u, v) and the thruster
-command log, each sampled on its own clock. Pure numpy on tables; writing them is replay's job.
+GPS (rate, noise, dropouts), compass (rate, noise) and an optional DVL (u, v), each sampled
+on its own clock, and the thruster command log, which is what the controller published: a
+message at each of its ticks and at each switch, a few milliseconds late. Pure numpy on
+tables; writing them is replay's job.
 """
 from __future__ import annotations
 
@@ -57,6 +59,31 @@ def _dropout_mask(t: np.ndarray, per_min: float, mean_s: float, rng: np.random.G
     return keep
 
 
+def _command_log(traj: pd.DataFrame, rate: float, rng: np.random.Generator) -> pd.DataFrame:
+    """The commands as a logger records a controller's messages: one per tick at `rate` (in
+    phase with the run, as the controller is) and one at every change (a continuous law
+    switches between ticks), each 1-5 ms late (transport, constant) with 0.1 ms of jitter.
+    Sampling the commands on a clock of their own instead would lose the one-tick pulses of
+    a chattering law whenever two samples fall in one tick, which no recorder does."""
+    t = traj.t.to_numpy()
+    t0, t1 = float(t[0]), float(t[-1])
+    ticks = t0 + np.arange(int(math.floor((t1 - t0) * rate + 1e-9)) + 1) / rate
+    changed = np.r_[False, (np.diff(traj.a_p.to_numpy()) != 0) | (np.diff(traj.a_s.to_numpy()) != 0)]
+    events = np.asarray(traj.attrs.get("switch_events", {}).get("t", []), float)
+    events = events[(events > t0) & (events <= t1)]
+    # the value published at a tick or a changed row is that row's; at a switch event
+    # between rows, the next row's (the trajectory holds the old value until then)
+    on_rows = np.unique(np.r_[ticks[ticks <= t1], t[changed]])
+    i_rows = np.clip(np.searchsorted(t, on_rows + 1e-9, side="right") - 1, 0, t.size - 1)
+    i_events = np.clip(np.searchsorted(t, events - 1e-9, side="left"), 0, t.size - 1)
+    when = np.r_[on_rows, events]
+    order = np.argsort(when, kind="stable")
+    when, i = when[order], np.r_[i_rows, i_events][order]
+    late = when + rng.uniform(0.001, 0.005) + np.abs(rng.normal(0.0, 1e-4, when.size))
+    keep = np.r_[True, np.diff(late) > 0]
+    return pd.DataFrame({"t": late[keep], "a_p": traj.a_p.to_numpy()[i][keep], "a_s": traj.a_s.to_numpy()[i][keep]})
+
+
 def sense(traj: pd.DataFrame, config: SensorConfig, seed: int = 0) -> dict[str, pd.DataFrame]:
     """Sample `traj` (columns t x y psi u v r a_p a_s, dense) through the sensors.
 
@@ -80,6 +107,5 @@ def sense(traj: pd.DataFrame, config: SensorConfig, seed: int = 0) -> dict[str, 
         td = _clock(t0, t1, config.dvl_rate, rng)
         out["dvl"] = pd.DataFrame({"t": td, "u": _interp(traj, "u", td) + rng.normal(0, config.dvl_noise_mps, td.size),
                                    "v": _interp(traj, "v", td) + rng.normal(0, config.dvl_noise_mps, td.size)})
-    tk = _clock(t0, t1, config.command_rate, rng)
-    out["commands"] = pd.DataFrame({"t": tk, "a_p": _held(traj, "a_p", tk), "a_s": _held(traj, "a_s", tk)})
+    out["commands"] = _command_log(traj, config.command_rate, rng)
     return out

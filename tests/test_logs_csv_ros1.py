@@ -127,7 +127,7 @@ def medusa_bags(tmp_path_factory, homing_sensed):
     return folder, paths
 
 
-def test_medusa_split_bags_are_one_log_in_ned(medusa_bags, homing_truth):
+def test_medusa_split_bags_are_one_log_in_ned(medusa_bags, homing_truth, homing_sensed):
     folder, paths = medusa_bags
     assert len(paths) >= 3
     res = open_log(folder)
@@ -143,7 +143,13 @@ def test_medusa_split_bags_are_one_log_in_ned(medusa_bags, homing_truth):
     assert np.sqrt(np.mean((df.x + n0[0] - np.interp(t_abs, homing_truth.t, homing_truth.x)) ** 2)) < 0.6
     epsi = np.degrees(df.psi - np.interp(t_abs, homing_truth.t, homing_truth.psi))
     assert abs(np.mean(epsi)) < 0.3 and np.std(epsi) < 1.3
-    assert np.allclose(df.r, np.interp(t_abs, homing_truth.t, homing_truth.r), atol=0.02)  # deg/s converted
+    # deg/s converted (compared at the navigation messages: a row added at a command switch
+    # interpolates r across the kink the switch puts in it)
+    ct = homing_sensed["compass"].t.to_numpy()
+    near = np.clip(np.searchsorted(ct, t_abs.to_numpy()), 1, ct.size - 1)
+    nav = np.minimum(np.abs(ct[near] - t_abs), np.abs(ct[near - 1] - t_abs)) < 1e-3
+    assert nav.mean() > 0.9
+    assert np.allclose(df.r[nav], np.interp(t_abs[nav], homing_truth.t, homing_truth.r), atol=0.02)
     assert set(np.unique(df.a_p.dropna())) == {33.0, 99.0}
     assert len(open_log(paths).table) == len(df)  # the files themselves, or their folder
 

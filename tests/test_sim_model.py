@@ -211,3 +211,16 @@ def test_effective_switches_drop_levels_held_for_milliseconds():
     traj.attrs["switch_events"] = {"t": [10.0, 20.0, 20.001, 20.002, 20.003, 30.0, 40.0, 40.1, 40.2, 40.3],
                                    "mode": [1, -1, 1, -1, 1, -1, 1, -1, 1, -1]}
     assert effective_switches(traj).tolist() == [10.0, 30.0, 40.0, 40.1, 40.2, 40.3]
+
+
+def test_equilibrium_is_the_steady_state_reached_from_rest():
+    # A fitted model with no quadratic sway drag: from the drag-law guess, (7)-(9) also have
+    # a root turning against the torque (r < 0 at a0 = 99). The vehicle never gets there:
+    # run from rest at a constant command, it settles where equilibrium() must say.
+    vp = VehicleParams(L=0.0590561, m_u=33.9156043, m_v=50.4500822, m_r=2.2608649, K=0.0036, X_u=-4.475e-05,
+                       X_uu=-29.0268829, Y_v=-59.1761371, Y_vv=0.0, N_r=-2.4793570, N_rr=-2.6823648)
+    for a0 in (33.0, 66.0, 99.0):
+        run = simulate(vp, ConstantLaw(a0), duration=300.0, output_rate=1.0, controller_rate=None)
+        eq = equilibrium(vp, a0)
+        assert eq.r > 0
+        assert (eq.u, eq.v, eq.r) == pytest.approx((run.u.iloc[-1], run.v.iloc[-1], run.r.iloc[-1]), abs=1e-6)
