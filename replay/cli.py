@@ -93,7 +93,7 @@ def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
 @click.option("--compass-rate", type=float, default=10.0, show_default=True, help="Compass (and navigation) rate [Hz].")
 @click.option("--compass-noise", type=float, default=1.0, show_default=True, help="Compass noise [deg] (.mcap).")
 @click.option("--dvl-rate", type=float, default=None, help="Log surge/sway from a DVL at this rate [Hz] (.mcap).")
-@click.option("--command-rate", type=float, default=10.0, show_default=True, help="Thruster command logging rate [Hz].")
+@click.option("--command-rate", type=float, default=10.0, show_default=True, help="Rate the controller publishes its thruster commands [Hz] (and at each switch).")
 @click.option("--origin", default="38.70,-9.20", show_default=True, help="LAT,LON of the NED origin (.mcap).")
 @click.option("--name", "vehicle_name", default="medusa", show_default=True, help="Vehicle name in the topics (.mcap).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True,
