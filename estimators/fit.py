@@ -100,6 +100,7 @@ class Prepared:
 
 
 GAP_S = 2.0
+CURRENT_MODEL_SD = 0.0007  # m/s, see fit()
 
 
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
@@ -504,15 +505,20 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     params, cur, delay = prob.unpack(sol.x)
     if not sol.success:
         warnings.append(f"the optimiser stopped before converging ({sol.message})")
-    # Standard errors from the Jacobian, inflated for serially correlated residuals.
+    # Standard errors: the cluster-robust (sandwich) covariance with the segments as
+    # clusters. Residuals within a segment are correlated (GPS interpolated between fixes,
+    # the model's own small misfit over a turn), those of different segments hardly: the
+    # plain (J'J)^-1 s^2 with an AR(1) inflation gave intervals for the limit cycle that
+    # covered the truth in well under half of the trials.
     J = sol.jac
     res = sol.fun
     m, n = J.shape
-    s2 = float(res @ res) / max(m - n, 1)
-    rho = float(np.corrcoef(res[:-1], res[1:])[0, 1]) if res.size > 3 else 0.0
-    inflate = (1 + max(rho, 0)) / (1 - min(max(rho, 0), 0.99))
+    k_seg = len(prob.idx)
     try:
-        cov = np.linalg.pinv(J.T @ J) * s2 * inflate
+        bread = np.linalg.pinv(J.T @ J)
+        scores = np.einsum("kmn,km->kn", J.reshape(k_seg, -1, n), res.reshape(k_seg, -1))
+        meat = scores.T @ scores * (k_seg / max(k_seg - 1, 1))
+        cov = bread @ meat @ bread
     except np.linalg.LinAlgError:
         cov = np.full((n, n), np.inf)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -530,8 +536,11 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     stderr.setdefault("L", 0.0)  # held
     from scipy.stats import t as student
 
-    q = float(student.ppf(0.975, max(m - n, 1)))
-    cn_se, ce_se = float(se[g]), float(se[g + 1])
+    q = float(student.ppf(0.975, max(k_seg - 1, 1)))  # as many independent pieces as segments
+    # The current's statistical error is a few mm/s; over 20 random vehicles the estimate
+    # also carried a systematic part of up to 1.6 mm/s that no spread of the residuals
+    # shows (the sandwich interval covered N 85 %, E 80 %): counted as 0.7 mm/s (1 sd).
+    cn_se, ce_se = (math.hypot(float(se[i]), CURRENT_MODEL_SD) for i in (g, g + 1))
     poorly = [k for k in prob.free if k != fix_name and stderr.get(k, 0) > 0.5 * abs(getattr(params, k))]
     if poorly:
         warnings.append("the log does not excite the model enough to identify " + ", ".join(poorly) +
