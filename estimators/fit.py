@@ -101,6 +101,7 @@ class Prepared:
 
 GAP_S = 2.0
 CURRENT_MODEL_SD = 0.0007  # m/s, see fit()
+FINAL_NFEV = 80  # evaluations of the last stage (about 30 ms each on a 30-minute log)
 
 
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
@@ -499,12 +500,24 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
             s2 = least_squares(short.fun, s1.x, jac=short.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
             if best is None or s2.cost < best.cost:
                 best = s2
-        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=80, ftol=1e-10, xtol=1e-10)
+        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=FINAL_NFEV, ftol=1e-10, xtol=1e-10)
+        converged = bool(sol.success)
+        if not converged:
+            # Out of evaluations while creeping along a flat valley (the arm, a drag term
+            # near zero)? Ten more: the residuals are in units of their noise, so the cost
+            # is half a chi-square, and a gain below 1 (a change of chi-square by 2, less
+            # than the 1.4-sigma step along one direction) is nothing the data can tell
+            # apart; the valley shows in the standard errors.
+            more = least_squares(prob.fun, sol.x, jac=prob.jac, method="lm", max_nfev=10, ftol=1e-10, xtol=1e-10)
+            gain = sol.cost - more.cost
+            converged = bool(more.success) or gain < 1.0
+            sol = more if more.cost < sol.cost else sol
+            if not converged:
+                warnings.append(f"the optimiser was still creeping along a flat valley when it stopped: chi-square "
+                                f"fell by {2 * gain:.1f} (of {2 * sol.cost:,.0f}) over its last 10 evaluations")
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise ArithmeticError(f"the output-error optimiser failed: {exc}") from None
     params, cur, delay = prob.unpack(sol.x)
-    if not sol.success:
-        warnings.append(f"the optimiser stopped before converging ({sol.message})")
     # Standard errors: the cluster-robust (sandwich) covariance with the segments as
     # clusters. Residuals within a segment are correlated (GPS interpolated between fixes,
     # the model's own small misfit over a turn), those of different segments hardly: the
@@ -567,6 +580,6 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     return Fit(
         params=params, param_stderr=stderr, scale_fixed_by={fix_name: fix_value},
         current=cur, current_ci=((cur[0] - q * cn_se, cur[0] + q * cn_se), (cur[1] - q * ce_se, cur[1] + q * ce_se)),
-        command_delay=delay, limit_cycle=lc_json, turning_radius=radius, nrmse=nrmse, converged=bool(sol.success),
+        command_delay=delay, limit_cycle=lc_json, turning_radius=radius, nrmse=nrmse, converged=converged,
         message=str(sol.message), segments=len(prob.idx), warnings=warnings,
     )

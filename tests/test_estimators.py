@@ -142,3 +142,34 @@ def test_fixing_another_parameter_rescales_everything_but_l():
 def test_fit_needs_commands():
     with pytest.raises(EstimationError, match="thruster commands"):
         fit(pd.DataFrame({"t": np.arange(200.0), "x": np.zeros(200), "y": np.zeros(200), "psi": np.zeros(200)}))
+
+
+def _short_homing_log():
+    run = simulate(MEDUSA, HomingLaw(66, 33, math.radians(-90), (0.0, 0.0)), start=(-20.0, 20.0, 0.0), duration=300.0,
+                   output_rate=20.0)
+    return as_logged(run, seed=4)
+
+
+def test_an_optimiser_out_of_evaluations_is_reported_not_hidden(monkeypatch):
+    import estimators.fit as fit_module
+
+    real = fit_module.least_squares
+
+    def starved(fun, x0, **kw):  # the real optimiser, its last stage stopped after 2 evaluations
+        return real(fun, x0, **{**kw, "max_nfev": 2 if kw.get("max_nfev") == fit_module.FINAL_NFEV else kw.get("max_nfev")})
+
+    monkeypatch.setattr(fit_module, "least_squares", starved)
+    f = fit(_short_homing_log())
+    assert not f.converged
+    assert any("still creeping" in w for w in f.warnings)
+
+
+def test_an_optimiser_failure_is_one_error_not_a_traceback(monkeypatch):
+    import estimators.fit as fit_module
+
+    def broken(fun, x0, **kw):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(fit_module, "least_squares", broken)
+    with pytest.raises(ArithmeticError, match="output-error optimiser failed: SVD did not converge"):
+        fit(_short_homing_log())
