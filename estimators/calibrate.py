@@ -73,12 +73,17 @@ def transient_end_index(periods: np.ndarray, resolution_s: float) -> int:
     """First period from which every period stays within tolerance of the settled one.
 
     Settled = median of the last half; tolerance = 4 robust sigmas of the last half's
-    scatter, but at least 1.5 sampling steps and 0.5 % of the period."""
+    scatter, but at least 1.5 sampling steps and 0.5 % of the period, and never narrower
+    than the band the last half's periods span (give or take a sampling step): a discrete
+    controller's orbit spreads its periods over several ticks (21.5 to 21.8 s for MEDUSA at
+    10 Hz), mostly on one value, which leaves the robust sigma near zero."""
     last = periods[periods.size // 2:]
     settled = float(np.median(last))
     mad = 1.4826 * float(np.median(np.abs(last - settled)))
     tol = max(4 * mad, 1.5 * resolution_s, 0.005 * settled)
-    bad = np.nonzero(np.abs(periods - settled) > tol)[0]
+    lo = min(settled - tol, float(last.min()) - resolution_s)
+    hi = max(settled + tol, float(last.max()) + resolution_s)
+    bad = np.nonzero((periods < lo) | (periods > hi))[0]
     return int(bad[-1]) + 1 if bad.size else 0
 
 

@@ -173,3 +173,19 @@ def test_an_optimiser_failure_is_one_error_not_a_traceback(monkeypatch):
     monkeypatch.setattr(fit_module, "least_squares", broken)
     with pytest.raises(ArithmeticError, match="output-error optimiser failed: SVD did not converge"):
         fit(_short_homing_log())
+
+
+def test_a_logger_that_samples_commands_on_its_own_rows_still_calibrates(truth_10hz):
+    # A field CSV logger writes one row per compass sample, commands included, so every
+    # switch is up to 0.1 s late and the periods spread over 21.5-21.8 s; the transient
+    # test must not take that spread for a transient (this run once ended it at 541 s).
+    run = simulate(MEDUSA, DirectionLaw(45, 15), start=(0, 0, 0.37 * 35), duration=600.0, output_rate=20.0)
+    s = sense(run, SensorConfig(), seed=35)
+    c, g, k = s["compass"], s["gps"], s["commands"]
+    i = np.clip(np.searchsorted(k.t, c.t, side="right") - 1, 0, None)
+    rows = pd.DataFrame({"t": c.t, "x": np.interp(c.t, g.t, g.x), "y": np.interp(c.t, g.t, g.y), "psi": c.psi,
+                         "a_p": k.a_p.to_numpy()[i], "a_s": k.a_s.to_numpy()[i]})
+    cal = calibrate(rows)
+    assert cal.transient_end < 60 and cal.cycles >= 20
+    assert math.degrees(cal.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=1.5)
+    assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.03)
