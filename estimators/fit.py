@@ -94,7 +94,11 @@ class Prepared:
     cmd_as: np.ndarray
     # grid samples with a logged position and heading within GAP_S: only these are compared
     valid: np.ndarray
-    # ground velocity (smoothed derivative of position), for u and v under another current
+    # smoothed position and heading (the restarts' start states), and the ground velocity
+    # (their derivative), for u and v under another current
+    xs: np.ndarray
+    ys: np.ndarray
+    ps: np.ndarray
     vn: np.ndarray
     ve: np.ndarray
 
@@ -158,15 +162,14 @@ def prepare(df: pd.DataFrame, t_from=None, t_to=None) -> Prepared:
         u, v = c * vn + s * ve, -s * vn + c * ve
     du, dv, dr = _sg(u, dt, 1.5, 1), _sg(v, dt, 1.5, 1), _sg(r, dt, 1.5, 1)
     return Prepared(t, x, y, psi, a_p, a_s, u, v, r, du, dv, dr, dt, sigma_pos, sigma_psi, measured,
-                    tk[change], raw_ap[change], raw_as[change], valid, vn, ve)
+                    tk[change], raw_ap[change], raw_as[change], valid, xs, ys, ps, vn, ve)
 
 
 def with_current(p: Prepared, current: tuple[float, float]) -> Prepared:
     """`p` with its derived body velocities relative to the water under `current` (N, E)."""
     if p.measured_uv or current == (0.0, 0.0):
         return p
-    ps = _sg(p.psi, p.dt, 2.5)
-    c, s = np.cos(ps), np.sin(ps)
+    c, s = np.cos(p.ps), np.sin(p.ps)
     vn, ve = p.vn - current[0], p.ve - current[1]
     u, v = c * vn + s * ve, -s * vn + c * ve
     return dataclasses.replace(p, u=u, v=v, du=_sg(u, p.dt, 1.5, 1), dv=_sg(v, p.dt, 1.5, 1))
@@ -399,8 +402,7 @@ class _Restarts(_Problem):
         self.burn = int(round(burn_s / p.dt))
         idx = self.i0[:, None] + np.arange(self.burn, self.n_out + 1)[None, :]
         super().__init__(p, K, np.clip(idx, 0, p.t.size - 1), arm)
-        xs, ys, ps = _sg(p.x, p.dt, 2.5), _sg(p.y, p.dt, 2.5), _sg(p.psi, p.dt, 2.5)
-        self.starts = [((float(xs[i]), float(ys[i]), float(ps[i])), (float(p.u[i]), float(p.v[i]), float(p.r[i])))
+        self.starts = [((float(p.xs[i]), float(p.ys[i]), float(p.ps[i])), (float(p.u[i]), float(p.v[i]), float(p.r[i])))
                        for i in self.i0]
 
     def water_paths(self, thetas):

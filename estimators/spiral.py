@@ -218,9 +218,9 @@ def switching_axis(t, psi_unwrapped, sw: Switches) -> Axis:
     m_up, se_up = circular_mean(psi_up)
     m_dn, se_dn = circular_mean(wrap(psi_dn - math.pi))
     spread_up = se_up * math.sqrt(max(np.count_nonzero(np.isfinite(psi_up)), 1))
-    sigma, se, delay = solve_switch_delay(m_up, se_up, m_dn, se_dn, float(np.nanmedian(rate_up)),
-                                          float(np.nanmedian(rate_dn)))
-    return Axis(sigma, se, delay, spread_up, (float(np.nanmedian(rate_up)), float(np.nanmedian(rate_dn))))
+    r_lo, r_hi = float(np.nanmedian(rate_up)), float(np.nanmedian(rate_dn))
+    sigma, se, delay = solve_switch_delay(m_up, se_up, m_dn, se_dn, r_lo, r_hi)
+    return Axis(sigma, se, delay, spread_up, (r_lo, r_hi))
 
 
 def solve_switch_delay(a_up: float, se_up: float, a_dn: float, se_dn: float, r_lo: float,

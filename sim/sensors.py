@@ -43,11 +43,6 @@ def _interp(traj: pd.DataFrame, col: str, t: np.ndarray) -> np.ndarray:
     return np.interp(t, traj.t.to_numpy(), traj[col].to_numpy())
 
 
-def _held(traj: pd.DataFrame, col: str, t: np.ndarray) -> np.ndarray:
-    idx = np.searchsorted(traj.t.to_numpy(), t, side="right") - 1
-    return traj[col].to_numpy()[np.clip(idx, 0, len(traj) - 1)]
-
-
 def _dropout_mask(t: np.ndarray, per_min: float, mean_s: float, rng: np.random.Generator) -> np.ndarray:
     keep = np.ones(t.size, dtype=bool)
     if per_min <= 0 or t.size == 0:

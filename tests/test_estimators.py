@@ -13,14 +13,16 @@ from sim import MEDUSA, PARAM_NAMES, ConstantLaw, DirectionLaw, HomingLaw, Missi
 from sim.sensors import SensorConfig, sense
 
 
-def as_logged(truth, cfg=SensorConfig(), seed=0):
+def as_logged(truth, cfg=SensorConfig(), seed=0, switch_rows=True):
     """The canonical table ingest makes of a sensor log: compass timeline plus the instants
     the command switches between its levels (here every change is one), GPS and compass
-    interpolated, commands held (as tests/test_logs_* check the real ingest does)."""
+    interpolated, commands held (as tests/test_logs_* check the real ingest does).
+    switch_rows=False: one row per compass sample, commands included, as a field CSV
+    logger writes them."""
     s = sense(truth, cfg, seed=seed)
     c, g, k = s["compass"], s["gps"], s["commands"]
     kt, ap = k.t.to_numpy(), k.a_p.to_numpy()
-    t = np.union1d(c.t.to_numpy(), kt[1:][np.diff(ap) != 0])
+    t = np.union1d(c.t.to_numpy(), kt[1:][np.diff(ap) != 0]) if switch_rows else c.t.to_numpy()
     t = t[(t >= c.t.iloc[0]) & (t <= c.t.iloc[-1])]
     i = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, None)
     return pd.DataFrame({"t": t, "x": np.interp(t, g.t, g.x), "y": np.interp(t, g.t, g.y), "psi": np.interp(t, c.t, c.psi),
@@ -180,12 +182,7 @@ def test_a_logger_that_samples_commands_on_its_own_rows_still_calibrates(truth_1
     # switch is up to 0.1 s late and the periods spread over 21.5-21.8 s; the transient
     # test must not take that spread for a transient (this run once ended it at 541 s).
     run = simulate(MEDUSA, DirectionLaw(45, 15), start=(0, 0, 0.37 * 35), duration=600.0, output_rate=20.0)
-    s = sense(run, SensorConfig(), seed=35)
-    c, g, k = s["compass"], s["gps"], s["commands"]
-    i = np.clip(np.searchsorted(k.t, c.t, side="right") - 1, 0, None)
-    rows = pd.DataFrame({"t": c.t, "x": np.interp(c.t, g.t, g.x), "y": np.interp(c.t, g.t, g.y), "psi": c.psi,
-                         "a_p": k.a_p.to_numpy()[i], "a_s": k.a_s.to_numpy()[i]})
-    cal = calibrate(rows)
+    cal = calibrate(as_logged(run, seed=35, switch_rows=False))
     assert cal.transient_end < 60 and cal.cycles >= 20
     assert math.degrees(cal.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=1.5)
     assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.03)
