@@ -26,8 +26,10 @@ STATUS_OK = 0
 STATUS_EVENTS_TRUNCATED = 1
 
 _EPS_T = 1e-9
-# Reassociation and contraction only: infinities (a fault that never comes) and NaN keep IEEE meaning.
-_FAST = {"nsz", "arcp", "contract", "reassoc"}
+# No fastmath anywhere: reassociation and contraction let LLVM order the arithmetic
+# differently in an in-process compile, a cache load and the parallel batch, and the fit
+# amplifies those last-bit differences into different printed numbers. Strict IEEE
+# arithmetic gives the same bits cold or warm and on any number of threads.
 
 
 @njit(cache=True, inline="always")
@@ -139,7 +141,7 @@ def _record(ev, k, t, s, mode):
     return True
 
 
-@njit(cache=True, fastmath=_FAST)
+@njit(cache=True)
 def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
             pre_code, pre_lp, fault_t, post_code, post_lp,
             cmd_t, cmd_ap, cmd_as, zeno_dwell, out, ev, sl):
@@ -345,7 +347,7 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
     return n_ev, n_sl, status
 
 
-@njit(cache=True, parallel=True, fastmath=_FAST)
+@njit(cache=True, parallel=True)
 def run_batch(P, S0, T0, n_out, out_dt, dt, ctrl_dt, CUR,
               PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
               cmd_t, cmd_ap, cmd_as, cmd_off, zeno_dwell, OUT, EV, SL, COUNTS):
