@@ -452,6 +452,82 @@ def _initial_current(p: Prepared) -> tuple[float, float]:
     return 0.0, 0.0
 
 
+def _cluster_covariance(J: np.ndarray, res: np.ndarray, k_seg: int) -> np.ndarray:
+    """The cluster-robust (sandwich) covariance of least-squares estimates, the segments as
+    clusters (see fit())."""
+    n = J.shape[1]
+    try:
+        bread = np.linalg.pinv(J.T @ J)
+        scores = np.einsum("kmn,km->kn", J.reshape(k_seg, -1, n), res.reshape(k_seg, -1))
+        meat = scores.T @ scores * (k_seg / max(k_seg - 1, 1))
+        return bread @ meat @ bread
+    except np.linalg.LinAlgError:
+        return np.full((n, n), np.inf)
+
+
+def _t_quantile(df: int) -> float:
+    from scipy.stats import t as student
+
+    return float(student.ppf(0.975, max(df, 1)))
+
+
+@dataclass(frozen=True)
+class CurrentFit:
+    """A constant current (N, E) [m/s] with its 95 % CI, for a model held fixed."""
+
+    current: tuple[float, float]
+    current_ci: tuple[tuple[float, float], tuple[float, float]]
+    command_delay: float
+    segments: int
+
+
+def fit_current(df: pd.DataFrame, params: VehicleParams, segment_s: float = 120.0, burn_s: float = 3.0,
+                t_from=None, t_to=None) -> CurrentFit:
+    """The current (and the command delay) that make a given model's open-loop run of the
+    logged commands follow the log, the model held fixed: the last stage of `fit` with only
+    those three unknowns. The current enters the kinematics (1)-(2) alone, after the
+    simulation, so only the delay costs runs of the model."""
+    p0 = prepare(df, t_from=t_from, t_to=t_to)
+    cur0 = _initial_current(p0)
+    prob = _WholeLog(with_current(p0, cur0), params.K, segment_s, burn_s, arm=params.L)
+    base = prob.theta0(params, cur0)
+    g = len(prob.free)
+    free = [g, g + 1, g + 2]
+
+    def full(z):
+        th = base.copy()
+        th[free] = z
+        return th
+
+    def fun(z):
+        return prob.fun(full(z))
+
+    def jac(z):
+        th = full(z)
+        step = 2e-3
+        paths = prob.water_paths([th, th + np.eye(th.size)[g + 2] * step])
+        cur = prob.unpack(th)[1]
+        r0 = prob.residuals_from(paths[0], cur)
+        J = np.empty((r0.size, 3))
+        for k in range(2):
+            dc = [cur[0], cur[1]]
+            dc[k] += 1e-4
+            J[:, k] = (prob.residuals_from(paths[0], tuple(dc)) - r0) / 1e-4
+        J[:, 2] = (prob.residuals_from(paths[1], cur) - r0) / step
+        return np.where(np.isfinite(J), J, 0.0)
+
+    try:
+        sol = least_squares(fun, base[free], jac=jac, method="lm", max_nfev=50, ftol=1e-10, xtol=1e-10)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise ArithmeticError(f"the current fit failed: {exc}") from None
+    k_seg = len(prob.idx)
+    cov = _cluster_covariance(sol.jac, sol.fun, k_seg)
+    q = _t_quantile(k_seg - 1)
+    cn, ce, delay = (float(v) for v in sol.x)
+    cn_se, ce_se = (math.hypot(math.sqrt(max(cov[i, i], 0.0)), CURRENT_MODEL_SD) for i in (0, 1))
+    return CurrentFit((cn, ce), ((cn - q * cn_se, cn + q * cn_se), (ce - q * ce_se, ce + q * ce_se)), delay, k_seg)
+
+
 def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float = 120.0, burn_s: float = 3.0,
         t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float | None = None) -> Fit:
     """Fit VehicleParams, a constant current (V_N, V_E) and the command delay to a log.
@@ -525,17 +601,9 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     # the model's own small misfit over a turn), those of different segments hardly: the
     # plain (J'J)^-1 s^2 with an AR(1) inflation gave intervals for the limit cycle that
     # covered the truth in well under half of the trials.
-    J = sol.jac
-    res = sol.fun
-    m, n = J.shape
     k_seg = len(prob.idx)
-    try:
-        bread = np.linalg.pinv(J.T @ J)
-        scores = np.einsum("kmn,km->kn", J.reshape(k_seg, -1, n), res.reshape(k_seg, -1))
-        meat = scores.T @ scores * (k_seg / max(k_seg - 1, 1))
-        cov = bread @ meat @ bread
-    except np.linalg.LinAlgError:
-        cov = np.full((n, n), np.inf)
+    cov = _cluster_covariance(sol.jac, sol.fun, k_seg)
+    n = cov.shape[0]
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     g = len(prob.free)
     G = prob.log_params_jacobian()
@@ -549,9 +617,7 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     stderr["K"] = 0.0
     stderr[fix_name] = 0.0
     stderr.setdefault("L", 0.0)  # held
-    from scipy.stats import t as student
-
-    q = float(student.ppf(0.975, max(k_seg - 1, 1)))  # as many independent pieces as segments
+    q = _t_quantile(k_seg - 1)  # as many independent pieces as segments
     # The current's statistical error is a few mm/s; over 20 random vehicles the estimate
     # also carried a systematic part of up to 1.6 mm/s that no spread of the residuals
     # shows (the sandwich interval covered N 85 %, E 80 %): counted as 0.7 mm/s (1 sd).

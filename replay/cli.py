@@ -15,6 +15,7 @@ import click
 
 from . import __version__
 from .errors import AuvReplayError, BadInputError
+from .io_util import check_output
 
 log = logging.getLogger("auv_replay")
 
@@ -30,6 +31,55 @@ def _floats(text: str, n: int, option: str, what: str) -> tuple[float, ...]:
     return values
 
 
+class Num(click.ParamType):
+    """A finite number within [lo, hi] (open at an end named in `open_`): NaN, inf and absurd
+    magnitudes are bad input, with the option's name and its range in the one-line error."""
+
+    name = "number"
+
+    def __init__(self, lo: float | None = None, hi: float | None = None, *, open_lo: bool = False,
+                 integer: bool = False, unit: str = ""):
+        self.lo, self.hi, self.open_lo, self.integer, self.unit = lo, hi, open_lo, integer, unit
+        self.name = "integer" if integer else "number"
+
+    def describe(self) -> str:
+        lo = "" if self.lo is None else f"{'>' if self.open_lo else '>='} {self.lo:g}"
+        hi = "" if self.hi is None else f"<= {self.hi:g}"
+        return " and ".join(x for x in (lo, hi) if x) + (f" {self.unit}" if self.unit else "")
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            v = value
+        else:
+            try:
+                v = int(value) if self.integer else float(value)
+            except (TypeError, ValueError):
+                self.fail(f"expected {'a whole number' if self.integer else 'a number'} {self.describe()}, got {value!r}",
+                          param, ctx)
+        ok = math.isfinite(v) and (self.lo is None or (v > self.lo if self.open_lo else v >= self.lo)) \
+            and (self.hi is None or v <= self.hi)
+        if not ok:
+            self.fail(f"expected a finite number {self.describe()}, got {value!r}", param, ctx)
+        return v
+
+    def get_metavar(self, param, ctx=None):  # click 8.1 and 8.2 signatures
+        return "INT" if self.integer else "FLOAT"
+
+
+def _num(text: str, option: str, lo: float, hi: float, unit: str) -> float:
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise BadInputError(f"{option}: expected a finite number from {lo:g} to {hi:g} {unit}, got {text!r}")
+    return v
+
+
+MAX_CONTROLLER_HZ = 1000.0
+MAX_SIM_ROWS = 5_000_000  # 9 float64 columns: 360 MB
+
+
 def _controller_rate(text: str) -> float | None:
     if str(text).lower() in ("continuous", "cont", "none"):
         return None
@@ -37,24 +87,105 @@ def _controller_rate(text: str) -> float | None:
         rate = float(text)
     except ValueError:
         rate = float("nan")
-    if not (rate > 0 and math.isfinite(rate)):
-        raise BadInputError(f"--controller-rate: expected a rate in Hz or 'continuous', got {text!r}")
+    if not (0 < rate <= MAX_CONTROLLER_HZ):
+        raise BadInputError(f"--controller-rate: expected a rate in Hz (above 0, at most {MAX_CONTROLLER_HZ:g}) or "
+                            f"'continuous', got {text!r}")
     return rate
 
 
-def load_vehicle(spec: str):
+def load_vehicle(spec: str, option: str = "--vehicle"):
     """'medusa' or a JSON file of VehicleParams (as written by `fit -o`)."""
+    return load_model(spec, option)[0]
+
+
+def load_model(spec: str, option: str = "--model"):
+    """(VehicleParams, current (N, E) in m/s or None) from 'medusa' or a model JSON file.
+
+    A `fit -o` file keeps the current fitted with the model under "fit"; a bare parameter
+    file has none."""
     from sim import MEDUSA, VehicleParams
 
-    if spec.lower() == "medusa":
-        return MEDUSA
+    if option == "--vehicle" and spec.lower() == "medusa":
+        return MEDUSA, None
     path = Path(spec)
+    if not path.exists():
+        hint = "'medusa' or " if option == "--vehicle" else ""
+        raise BadInputError(f"{option} {spec}: no such file (expected {hint}a model JSON written by `auv-replay fit -o`)")
     if not path.is_file():
-        raise BadInputError(f"--vehicle: {spec!r} is neither 'medusa' nor an existing JSON file")
+        raise BadInputError(f"{option} {spec}: not a regular file")
     try:
-        return VehicleParams.load(path)
+        if path.stat().st_size > 1 << 20:
+            raise ValueError("larger than 1 MiB, not a model file")
+        params = VehicleParams.load(path)
+        data = json.loads(path.read_text())
+    except UnicodeDecodeError:
+        raise BadInputError(f"{option} {path}: not a text (JSON) file") from None
     except (ValueError, OSError) as exc:
-        raise BadInputError(f"{path}: {exc}") from None
+        raise BadInputError(f"{option} {path}: {exc}") from None
+    cur = (data.get("fit") or {}).get("current") if isinstance(data, dict) and isinstance(data.get("fit"), dict) else None
+    current = None
+    if isinstance(cur, dict):
+        try:
+            current = (float(cur["n"]), float(cur["e"]))
+        except (KeyError, TypeError, ValueError):
+            raise BadInputError(f"{option} {path}: fit.current must be {{\"n\": m/s, \"e\": m/s}}, got {cur!r}") from None
+        if not all(math.isfinite(c) and abs(c) <= 10 for c in current):
+            raise BadInputError(f"{option} {path}: fit.current {cur!r} is not a current in m/s (finite, at most 10)")
+    return params, current
+
+
+def _set_verbosity(ctx: click.Context, verbose: int, quiet: bool) -> None:
+    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(level=level, format="auv-replay: %(levelname)s: %(message)s", stream=sys.stderr, force=True)
+    logging.captureWarnings(True)
+    root = ctx.find_root()
+    if root.obj is None:
+        root.obj = {}
+    root.obj.update({"verbose": verbose, "quiet": quiet})
+
+
+def verbosity(f):
+    """-v/-q after the subcommand too (`auv-replay calibrate LOG -q`); they add to the group's."""
+
+    def cb(ctx, param, value):
+        root = ctx.find_root()
+        obj = root.obj or {}
+        if param.name == "quiet_" and value:
+            _set_verbosity(ctx, obj.get("verbose", 0), True)
+        elif param.name == "verbose_" and value:
+            _set_verbosity(ctx, obj.get("verbose", 0) + value, obj.get("quiet", False))
+        return value
+
+    f = click.option("-q", "--quiet", "quiet_", is_flag=True, expose_value=False, callback=cb,
+                     help="Only errors on stderr.")(f)
+    f = click.option("-v", "--verbose", "verbose_", count=True, expose_value=False, callback=cb,
+                     help="More detail on stderr; -v also shows tracebacks of internal errors.")(f)
+    return f
+
+
+def dumps(obj, indent: int | None = 2) -> str:
+    """Strict JSON: NaN and infinities become null (json's default writes NaN and Infinity,
+    which no JSON parser but Python's reads)."""
+
+    def clean(o):
+        if isinstance(o, float):
+            return o if math.isfinite(o) else None
+        if isinstance(o, dict):
+            return {str(k): clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if hasattr(o, "item") and callable(o.item):  # numpy scalars
+            return clean(o.item())
+        return o
+
+    return json.dumps(clean(obj), indent=indent, allow_nan=False)
+
+
+def check_inputs(log_paths) -> None:
+    """The inputs exist before anything else is looked at (an output path included)."""
+    missing = [str(p) for p in log_paths if not Path(p).exists()]
+    if missing:
+        raise BadInputError(f"{', '.join(missing)}: no such file or folder (the log to read)")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -64,36 +195,34 @@ def load_vehicle(spec: str):
 @click.pass_context
 def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
     """Calibrate, fit and replay single-thruster emergency homing of MEDUSA-class vehicles."""
-    level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
-    logging.basicConfig(level=level, format="auv-replay: %(levelname)s: %(message)s", stream=sys.stderr, force=True)
-    logging.captureWarnings(True)
-    ctx.obj = {"verbose": verbose, "quiet": quiet}
+    _set_verbosity(ctx, verbose, quiet)
 
 
 @cli.command()
+@verbosity
 @click.option("--vehicle", default="medusa", show_default=True, help="'medusa' (Table 2) or a model JSON file.")
 @click.option("--law", type=click.Choice(["constant", "direction", "homing"]), default="homing", show_default=True)
-@click.option("--a0", type=float, default=66.0, show_default=True, help="Mean port command [%].")
-@click.option("--da", type=float, default=33.0, show_default=True, help="Switching amplitude [%].")
-@click.option("--dpsi", type=float, default=-90.0, show_default=True, help="Onboard offset estimate Δψ̂ [deg] (homing).")
-@click.option("--axis", type=float, default=0.0, show_default=True, help="Switching axis σ [deg] (direction law; 0 is law 11).")
+@click.option("--a0", type=Num(-100, 100, unit="%"), default=66.0, show_default=True, help="Mean port command [%].")
+@click.option("--da", type=Num(0, 100, unit="%"), default=33.0, show_default=True, help="Switching amplitude [%].")
+@click.option("--dpsi", type=Num(-360, 360, unit="deg"), default=-90.0, show_default=True, help="Onboard offset estimate Δψ̂ [deg] (homing).")
+@click.option("--axis", type=Num(-360, 360, unit="deg"), default=0.0, show_default=True, help="Switching axis σ [deg] (direction law; 0 is law 11).")
 @click.option("--target", default=None, help="Homing target N,E [m].")
 @click.option("--start", default="0,0,0", show_default=True, help="Start N,E [m] and heading [deg].")
 @click.option("--current", default="0,0", show_default=True, help="Constant current N,E [m/s].")
-@click.option("--duration", type=float, default=600.0, show_default=True, help="Seconds to simulate.")
+@click.option("--duration", type=Num(0, 1e6, open_lo=True, unit="s"), default=600.0, show_default=True, help="Seconds to simulate.")
 @click.option("--controller-rate", default="10", show_default=True, help="Controller rate [Hz] or 'continuous'.")
-@click.option("--fault-at", type=float, default=None, help="Starboard fault time [s]; before it a twin-thruster transit runs.")
-@click.option("--heading", type=float, default=None, help="Transit heading [deg] before the fault (default: toward the target).")
-@click.option("--surge", type=float, default=50.0, show_default=True, help="Transit surge command [%] before the fault.")
-@click.option("--output-rate", type=float, default=10.0, show_default=True, help="Rows per second in the output.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sensor noise, stored with the run.")
-@click.option("--gps-rate", type=float, default=5.0, show_default=True, help="GPS fixes per second (.mcap).")
-@click.option("--gps-noise", type=float, default=0.5, show_default=True, help="GPS noise per axis [m] (.mcap).")
-@click.option("--gps-dropouts", type=float, default=0.0, show_default=True, help="GPS dropouts per minute (.mcap).")
-@click.option("--compass-rate", type=float, default=10.0, show_default=True, help="Compass (and navigation) rate [Hz].")
-@click.option("--compass-noise", type=float, default=1.0, show_default=True, help="Compass noise [deg] (.mcap).")
-@click.option("--dvl-rate", type=float, default=None, help="Log surge/sway from a DVL at this rate [Hz] (.mcap).")
-@click.option("--command-rate", type=float, default=10.0, show_default=True, help="Rate the controller publishes its thruster commands [Hz] (and at each switch).")
+@click.option("--fault-at", type=Num(0, 1e6, unit="s"), default=None, help="Starboard fault time [s]; before it a twin-thruster transit runs.")
+@click.option("--heading", type=Num(-360, 360, unit="deg"), default=None, help="Transit heading [deg] before the fault (default: toward the target).")
+@click.option("--surge", type=Num(-100, 100, unit="%"), default=50.0, show_default=True, help="Transit surge command [%] before the fault.")
+@click.option("--output-rate", type=Num(0, 1000, open_lo=True, unit="Hz"), default=10.0, show_default=True, help="Rows per second in the output.")
+@click.option("--seed", type=Num(0, 2**32 - 1, integer=True), default=0, show_default=True, help="Seed of the sensor noise, stored with the run.")
+@click.option("--gps-rate", type=Num(0, 100, open_lo=True, unit="Hz"), default=5.0, show_default=True, help="GPS fixes per second (.mcap).")
+@click.option("--gps-noise", type=Num(0, 1000, unit="m"), default=0.5, show_default=True, help="GPS noise per axis [m] (.mcap).")
+@click.option("--gps-dropouts", type=Num(0, 60, unit="per minute"), default=0.0, show_default=True, help="GPS dropouts per minute (.mcap).")
+@click.option("--compass-rate", type=Num(0, 1000, open_lo=True, unit="Hz"), default=10.0, show_default=True, help="Compass (and navigation) rate [Hz].")
+@click.option("--compass-noise", type=Num(0, 180, unit="deg"), default=1.0, show_default=True, help="Compass noise [deg] (.mcap).")
+@click.option("--dvl-rate", type=Num(0, 100, open_lo=True, unit="Hz"), default=None, help="Log surge/sway from a DVL at this rate [Hz] (.mcap).")
+@click.option("--command-rate", type=Num(0, 1000, open_lo=True, unit="Hz"), default=10.0, show_default=True, help="Rate the controller publishes its thruster commands [Hz] (and at each switch).")
 @click.option("--origin", default="38.70,-9.20", show_default=True, help="LAT,LON of the NED origin (.mcap).")
 @click.option("--name", "vehicle_name", default="medusa", show_default=True, help="Vehicle name in the topics (.mcap).")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True,
@@ -105,6 +234,7 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
     from sim import ConstantLaw, DirectionLaw, HomingLaw, Mission, NominalLaw, limit_cycle
     from sim import simulate as run
 
+    check_output(output, (".csv", ".mcap"))
     params = load_vehicle(vehicle)
     rate = _controller_rate(controller_rate)
     sn, se, spsi = _floats(start, 3, "--start", "N,E,PSI_DEG (metres, metres, degrees)")
@@ -147,6 +277,10 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
             log.warning("--current: %.3f m/s is at least the vehicle's drift speed V_f = %.3f m/s at a0=%g, da=%g; "
                         "it cannot make headway against it", math.hypot(*cur), v_f, a0, da)
     to_mcap = str(output).lower().endswith(".mcap")
+    rows = duration * max(output_rate, *((20.0, 2 * gps_rate, 2 * compass_rate, 2 * command_rate) if to_mcap else ()))
+    if rows > MAX_SIM_ROWS:
+        raise BadInputError(f"--duration {duration:g} s at {rows / duration:g} rows per second is {rows:,.0f} rows; "
+                            f"at most {MAX_SIM_ROWS:,} (shorten --duration or lower --output-rate and the sensor rates)")
     sensors = None
     if to_mcap:
         from sim.sensors import SensorConfig
@@ -197,7 +331,7 @@ def log_options(f):
         click.option("--time-units", type=click.Choice(["auto", "s", "ms", "us", "ns"]), default="auto", show_default=True),
         click.option("--origin", "origin", default=None, metavar="LAT,LON", help="Geodetic origin of the NED frame."),
         click.option("--utm-zone", default=None, metavar="ZONE", help="UTM zone of absolute UTM positions, e.g. 29N."),
-        click.option("--max-gap", type=float, default=2.0, show_default=True, help="Longest gap [s] bridged by interpolation."),
+        click.option("--max-gap", type=Num(0, 86400, open_lo=True, unit="s"), default=2.0, show_default=True, help="Longest gap [s] bridged by interpolation."),
     ]
     for o in reversed(opts):
         f = o(f)
@@ -224,28 +358,32 @@ def make_overrides(topics, columns, heading_units, time_units, origin, utm_zone,
 
 
 @cli.command()
+@verbosity
 @click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
 @log_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def info(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, as_json):
     """Streams, rates, time span, gaps, detected roles and recovery status of a log."""
+    check_inputs(log_paths)
     from .info import render, summarise
     from .logs import open_log
 
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
     data = summarise(res, [Path(p) for p in log_paths], max_gap)
-    click.echo(json.dumps(data, indent=2) if as_json else render(data))
+    click.echo(dumps(data) if as_json else render(data))
 
 
 @cli.command()
+@verbosity
 @click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
 @log_options
 @click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="OUT.parquet or OUT.csv")
 def ingest(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, output):
     """Write a log's canonical table (t x y psi u v r a_p a_s lat lon; SI, NED)."""
+    check_inputs(log_paths)
     from .info import write_table
-    from .io_util import atomic_path, check_output
+    from .io_util import atomic_path
     from .logs import open_log
 
     out, suffix = check_output(output, (".parquet", ".csv"))
@@ -278,16 +416,18 @@ def _estimate(fn, *args, **kwargs):
 
 
 @cli.command()
+@verbosity
 @click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
 @log_options
-@click.option("--from", "t_from", type=float, default=None, help="Start of the window [s from log start].")
-@click.option("--to", "t_to", type=float, default=None, help="End of the window [s from log start].")
-@click.option("--axis", "axis_deg", type=float, default=None,
+@click.option("--from", "t_from", type=Num(-1e9, 1e9, unit="s"), default=None, help="Start of the window [s from log start].")
+@click.option("--to", "t_to", type=Num(-1e9, 1e9, unit="s"), default=None, help="End of the window [s from log start].")
+@click.option("--axis", "axis_deg", type=Num(-360, 360, unit="deg"), default=None,
               help="The switching axis σ [deg] if known (0 for law 11); inferred from the switches otherwise.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, t_from, t_to, axis_deg,
               as_json):
     """Δψ and V_f (95 % CI) from a recorded spiral under law (11) or (22): the Δψ to load onboard."""
+    check_inputs(log_paths)
     from estimators.calibrate import calibrate as run_calibration
 
     from .errors import InsufficientDataError
@@ -305,10 +445,10 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
         if as_json and partial:
             keys = ("delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
                     "transient_end_s", "a0", "da", "switch_axis_deg")
-            click.echo(json.dumps({**{k: None for k in keys}, "current": partial.get("current"), "warnings": [str(exc)]}))
+            click.echo(dumps({**{k: None for k in keys}, "current": partial.get("current"), "warnings": [str(exc)]}))
         raise
     if as_json:
-        click.echo(json.dumps(cal.to_json(), indent=2))
+        click.echo(dumps(cal.to_json()))
         return
     j = cal.to_json()
     lines = [
@@ -330,23 +470,25 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
 
 
 @cli.command()
+@verbosity
 @click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
 @log_options
 @click.option("--fix", "fix", default="K=0.0036", show_default=True, metavar="NAME=VALUE",
               help="The one known parameter that fixes the scale.")
-@click.option("--from", "t_from", type=float, default=None, help="Start of the window [s].")
-@click.option("--to", "t_to", type=float, default=None, help="End of the window [s].")
-@click.option("--segment", type=float, default=120.0, show_default=True, help="Re-simulation segment length [s].")
-@click.option("--arm", type=float, default=None, metavar="M",
+@click.option("--from", "t_from", type=Num(-1e9, 1e9, unit="s"), default=None, help="Start of the window [s].")
+@click.option("--to", "t_to", type=Num(-1e9, 1e9, unit="s"), default=None, help="End of the window [s].")
+@click.option("--segment", type=Num(10, 1e5, open_lo=True, unit="s"), default=120.0, show_default=True, help="Re-simulation segment length [s].")
+@click.option("--arm", type=Num(0, 10, open_lo=True, unit="m"), default=None, metavar="M",
               help="Hold the thruster arm L at M metres (the geometry, when known); default: fitted.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False), default=None, help="Write the model as JSON.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, fix, t_from, t_to, segment,
         arm, output, as_json):
     """Fit the vehicle's model and the current to a log (equation error, then output error)."""
+    check_inputs(log_paths)
     from estimators.fit import fit as run_fit
 
-    from .io_util import atomic_path, check_output
+    from .io_util import atomic_path
     from .logs import open_log
 
     name, sep, value = fix.partition("=")
@@ -366,9 +508,9 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
     f = _estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to, arm=arm)
     if out is not None:
         with atomic_path(out) as tmp:
-            tmp.write_text(json.dumps({"params": f.params.to_dict(), "fit": f.to_json()}, indent=2) + "\n")
+            tmp.write_text(dumps({"params": f.params.to_dict(), "fit": f.to_json()}) + "\n")
     if as_json:
-        click.echo(json.dumps(f.to_json(), indent=2))
+        click.echo(dumps(f.to_json()))
         return
     lines = [f"model (scale fixed by {', '.join(f'{k}={v:g}' for k, v in f.scale_fixed_by.items())}; only ratios are "
              "identifiable from motion):"]
@@ -392,19 +534,22 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
 
 
 @cli.command()
+@verbosity
 @click.argument("log_paths", metavar="LOG...", nargs=-1, required=True, type=click.Path())
 @log_options
 @click.option("--target", "target_ll", default=None, metavar="LAT,LON", help="Homing target in degrees.")
 @click.option("--target-ned", default=None, metavar="N,E", help="Homing target in metres of the log's NED frame.")
-@click.option("--fault-at", type=float, default=None, help="Fault time [s from log start] if the log does not show it.")
+@click.option("--fault-at", type=Num(0, 1e9, unit="s"), default=None, help="Fault time [s from log start] if the log does not show it.")
 @click.option("--model", "model_file", default=None, type=click.Path(), help="Vehicle model JSON (from fit -o).")
 @click.option("--vehicle", "vehicle_name", default=None, type=click.Choice(["medusa"]),
               help="Use Table 2's MEDUSA, unfitted.")
-@click.option("--radius", type=float, default=10.0, show_default=True, help="Arrival radius about the target [m].")
+@click.option("--radius", type=Num(0, 1e5, open_lo=True, unit="m"), default=10.0, show_default=True, help="Arrival radius about the target [m].")
 @click.option("--what-if", "what_ifs", multiple=True, metavar="SPEC",
               help="Another predicted run: dpsi=DEG, current=N,E or a0=PCT,da=PCT.")
 @click.option("--controller-rate", default="10", show_default=True, help="Onboard controller rate [Hz] or 'continuous'.")
-@click.option("--rmse-periods", type=int, default=3, show_default=True, help="Periods over which position RMSE is taken.")
+@click.option("--current", "current_opt", default=None, metavar="N,E",
+              help="The current [m/s] during the homing; default: the model file's, or estimated from the log.")
+@click.option("--rmse-periods", type=Num(1, 1000, integer=True), default=3, show_default=True, help="Periods over which position RMSE is taken.")
 @click.option("--rrd", default=None, type=click.Path(dir_okay=False), help="Rerun recording to write (default LOG.rrd).")
 @click.option("--spawn", is_flag=True, help="Open a Rerun viewer.")
 @click.option("--connect", default=None, metavar="URL", help="Stream to a running viewer (rerun+http://...).")
@@ -412,12 +557,12 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.pass_context
 def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, target_ll, target_ned,
-           fault_at, model_file, vehicle_name, radius, what_ifs, controller_rate, rmse_periods, rrd, spawn, connect,
-           serve, as_json):
+           fault_at, model_file, vehicle_name, radius, what_ifs, controller_rate, current_opt, rmse_periods, rrd, spawn,
+           connect, serve, as_json):
     """Replay an incident: what the vehicle did against what the model predicts, and why."""
     import time
 
-    from .io_util import atomic_path, check_output
+    from .io_util import atomic_path
     from .logs import open_log
     from .pipeline import parse_what_if
     from .pipeline import replay as run_replay
@@ -429,20 +574,25 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
         if not quiet:
             click.echo(f"auv-replay: [{time.perf_counter() - t_start:5.1f} s] {msg}", err=True)
 
+    check_inputs(log_paths)
     if target_ll and target_ned:
         raise BadInputError("--target and --target-ned: give one of them")
+    if model_file and vehicle_name:
+        raise BadInputError("--model and --vehicle: give one of them")
     rate = _controller_rate(controller_rate)
-    if not radius > 0:
-        raise BadInputError(f"--radius: must be positive, got {radius}")
     specs = [parse_what_if(w) for w in what_ifs]
-    params = None
-    source = "fit"
+    if connect is not None:
+        _check_url(connect)
+    params, file_current, source = None, None, "fit"
     if model_file:
-        params = load_vehicle(model_file)
+        params, file_current = load_model(model_file, "--model")
         source = str(model_file)
     elif vehicle_name:
-        params = load_vehicle(vehicle_name)
+        params, file_current = load_model(vehicle_name, "--vehicle")
         source = vehicle_name
+    given_current = _floats(current_opt, 2, "--current", "N,E in m/s") if current_opt else None
+    if given_current is not None and max(map(abs, given_current)) > 10:
+        raise BadInputError(f"--current {current_opt}: N,E in m/s, at most 10 m/s each")
     tgt_ned = _floats(target_ned, 2, "--target-ned", "N,E in metres") if target_ned else None
     tgt_ll = None
     if target_ll:
@@ -452,17 +602,25 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
             tgt_ll = parse_latlon(target_ll, "--target")
         except ValueError as exc:
             raise BadInputError(str(exc)) from None
+    from .logs import detect_format
+
+    detect_format([Path(p) for p in log_paths])  # a folder of several logs is refused before any work
     first = Path(log_paths[0])
-    rrd_path = Path(rrd) if rrd else (first.with_suffix(".rrd") if first.is_file() else first.parent / (first.name + ".rrd"))
-    check_output(rrd_path, (".rrd",))
+    if rrd is not None:
+        rrd_path = Path(rrd)
+    elif first.is_file():
+        rrd_path = first.with_suffix(".rrd")
+    else:
+        rrd_path = first.parent / (first.resolve().name + ".rrd")
+    check_output(rrd_path, (".rrd",), "--rrd")
     progress(f"ingesting {', '.join(log_paths)}")
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res_log = open_log(list(log_paths), ov)
     df = res_log.table
     if res_log.recovery.damaged:
         log.warning("damaged log: %s", df.attrs.get("recovery"))
+    org = df.attrs.get("origin")
     if tgt_ll is not None:
-        org = df.attrs.get("origin")
         if not org:
             raise BadInputError("--target LAT,LON: the log has no geodetic origin to place it; pass --origin LAT,LON "
                                 "or use --target-ned N,E")
@@ -471,12 +629,33 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
 
         n, e = ned_from_geodetic(np.array([tgt_ll[0]]), np.array([tgt_ll[1]]), (org["lat"], org["lon"]))
         tgt_ned = (float(n[0]), float(e[0]))
+        _check_target_distance(df, tgt_ned, f"--target {target_ll}", swapped=tgt_ll)
+    elif tgt_ned is not None:
+        if org and abs(tgt_ned[0] - org["lat"]) < 1 and abs(tgt_ned[1] - org["lon"]) < 1:
+            log.warning("--target-ned %s looks like degrees (the log's origin is %.4f,%.4f); --target-ned takes metres "
+                        "North,East of the log's frame, --target takes LAT,LON", target_ned, org["lat"], org["lon"])
+        _check_target_distance(df, tgt_ned, f"--target-ned {target_ned}")
     if tgt_ned is None:
         md_target = (df.attrs.get("metadata") or {}).get("target")
         if isinstance(md_target, (list, tuple)) and len(md_target) == 2:
-            tgt_ned = (float(md_target[0]), float(md_target[1]))
+            try:
+                tgt_ned = (float(md_target[0]), float(md_target[1]))
+            except (TypeError, ValueError):
+                tgt_ned = None
+            if tgt_ned is not None:
+                _check_target_distance(df, tgt_ned, "the log's auv_replay target")
+    if given_current is not None:
+        cur, cur_source = given_current, "given by --current"
+    elif file_current is not None:
+        cur, cur_source = file_current, f"from {model_file}"
+    else:
+        cur, cur_source = None, None
     res = run_replay(df, target_ned=tgt_ned, fault_at=fault_at, params=params, model_source=source, radius=radius,
-                     what_ifs=specs, controller_rate=rate, rmse_periods=rmse_periods, progress=progress)
+                     what_ifs=specs, controller_rate=rate, rmse_periods=rmse_periods, progress=progress,
+                     current=cur, current_source=cur_source)
+    if as_json:
+        for w in res.warnings:
+            log.warning("%s", w)
     progress(f"rendering to {rrd_path}")
     from .render import close_recording, open_recording, render
 
@@ -496,7 +675,7 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     if as_json:
         out = res.to_json()
         out["rrd"] = str(rrd_path)
-        click.echo(json.dumps(out, indent=2, default=float))
+        click.echo(dumps(out))
         return
     lg, pr, ol = res.logged.metrics, res.predicted.metrics, res.open_loop.metrics
     fmt = lambda v, unit="s": "never" if v is None else f"{v:.0f} {unit}"  # noqa: E731
@@ -504,7 +683,8 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
         f"fault at {res.fault_s:.1f} s ({res.fault_source}); target N {res.target['n']:.1f}, E {res.target['e']:.1f} m",
         f"onboard controller: a0 = {res.controller['a0']:g}, Δa = {res.controller['da']:g}, "
         f"Δψ̂ = {res.controller['dpsi_deg']:.1f}°, {'continuous' if rate is None else f'{rate:g} Hz'}",
-        f"model: {source}" + (f", current {100 * res.current[0]:.1f} N {100 * res.current[1]:.1f} E cm/s" if any(res.current) else ""),
+        f"model: {res.model_description}; current {100 * res.current[0]:.1f} N {100 * res.current[1]:.1f} E cm/s "
+        f"({res.current_source})",
         f"{'':<24}{'logged':>12}{'predicted':>12}{'open loop':>12}",
         f"{'time to ' + format(radius, 'g') + ' m':<24}{fmt(lg.time_to_radius_s):>12}{fmt(pr.time_to_radius_s):>12}{fmt(ol.time_to_radius_s):>12}",
         f"{'closest approach':<24}{lg.closest_approach_m:>10.1f} m{pr.closest_approach_m:>10.1f} m{ol.closest_approach_m:>10.1f} m",
@@ -519,8 +699,60 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
                      f"final radius {run.metrics.final_radius_m:.1f} m")
     for e in res.explanations:
         lines.append(f"why: {e}")
-    lines.append(f"wrote {rrd_path} (open it with: rerun {rrd_path})")
+    for w in res.warnings:
+        lines.append(f"note: {w}")
+    lines.append(f"wrote {rrd_path} (open it with: {_rerun_command()} {rrd_path})")
     click.echo("\n".join(lines))
+
+
+def _rerun_command() -> str:
+    """How to start the viewer from this shell: `rerun` where the PATH finds ours, else the
+    path of the one installed beside this Python (relative when it is below the current
+    folder, as the README's .venv is)."""
+    import os
+    import shutil
+
+    ours = Path(sys.executable).parent / "rerun"
+    found = shutil.which("rerun")
+    if found and Path(found).resolve() == ours.resolve():
+        return "rerun"
+    if not ours.exists():
+        return "rerun"
+    try:
+        rel = os.path.relpath(ours, Path.cwd())
+    except ValueError:
+        rel = str(ours)
+    return rel if not rel.startswith("..") else str(ours)
+
+
+MAX_TARGET_DISTANCE_M = 20_000.0
+
+
+def _check_target_distance(df, tgt_ned, what: str, swapped=None) -> None:
+    """A target further from every logged position than a small vehicle could plausibly
+    home from is a mistyped target, not an incident."""
+    import numpy as np
+
+    ok = np.isfinite(df.x.to_numpy()) & np.isfinite(df.y.to_numpy()) if "x" in df.columns else None
+    if ok is None or not ok.any():
+        return
+    d = float(np.min(np.hypot(df.x.to_numpy()[ok] - tgt_ned[0], df.y.to_numpy()[ok] - tgt_ned[1])))
+    if d > MAX_TARGET_DISTANCE_M:
+        hint = "; latitude and longitude may be swapped (LAT first)" if swapped is not None else ""
+        raise BadInputError(f"{what}: the target is {d / 1000:,.0f} km from the vehicle's track, further than a "
+                            f"vehicle homes from ({MAX_TARGET_DISTANCE_M / 1000:.0f} km){hint}")
+
+
+def _check_url(url: str) -> None:
+    from urllib.parse import urlparse
+
+    u = urlparse(url)
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    if u.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not u.hostname or port is None:
+        raise BadInputError(f"--connect {url!r}: expected a viewer's URL like rerun+http://127.0.0.1:9876/proxy")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -531,11 +763,16 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except click.ClickException as exc:
-        exc.show()
+        # one line, as for every other bad input; the usage is what --help is for
+        msg = exc.format_message()
+        ctx = getattr(exc, "ctx", None)
+        if isinstance(exc, click.UsageError) and ctx is not None:
+            msg += f" (see '{ctx.command_path} --help')"
+        click.echo(f"auv-replay: error: {msg}", err=True)
         sys.exit(exc.exit_code)
     except click.exceptions.Abort:
-        click.echo("auv-replay: aborted", err=True)
-        sys.exit(1)
+        click.echo("auv-replay: interrupted", err=True)
+        sys.exit(130)
     except AuvReplayError as exc:
         click.echo(f"auv-replay: error: {exc}", err=True)
         sys.exit(exc.exit_code)

@@ -7,16 +7,19 @@ import tempfile
 from pathlib import Path
 
 
-def check_output(output: str | Path, allowed: tuple[str, ...]) -> tuple[Path, str]:
-    """The output path and its suffix, or a one-line error naming what -o accepts."""
+def check_output(output: str | Path, allowed: tuple[str, ...], option: str = "-o") -> tuple[Path, str]:
+    """The output path and its suffix, or a one-line error naming the option, what it
+    accepts, or the missing folder."""
     from .errors import BadInputError
 
     path = Path(output)
+    if not str(output).strip():
+        raise BadInputError(f"{option}: empty path; give a file name ending in {' or '.join(allowed)}")
     suffix = path.suffix.lower()
     if suffix not in allowed:
-        raise BadInputError(f"-o {path}: unknown output format {suffix or '(none)'}; use {' or '.join(allowed)}")
+        raise BadInputError(f"{option} {path}: unknown output format {suffix or '(none)'}; use {' or '.join(allowed)}")
     if not path.parent.exists():
-        raise BadInputError(f"-o {path}: folder {path.parent} does not exist")
+        raise BadInputError(f"{option} {path}: folder {path.parent} does not exist")
     return path, suffix
 
 

@@ -64,6 +64,10 @@ class ReplayResult:
     explanations: list[str]
     phases: list[tuple[float, str]]
     start_utc_ns: int | None
+    model_description: str = ""
+    current_source: str = ""
+    current_ci: tuple | None = None
+    warnings: list[str] = field(default_factory=list)
     log_table: pd.DataFrame = field(repr=False, default=None)
 
     def to_json(self) -> dict:
@@ -71,7 +75,10 @@ class ReplayResult:
             "fault_s": self.fault_s,
             "target": self.target,
             "controller": self.controller,
-            "model": self.model,
+            "model": {**self.model, "description": self.model_description},
+            "current": {"n": self.current[0], "e": self.current[1], "source": self.current_source,
+                        "ci": None if self.current_ci is None else {"n": list(self.current_ci[0]),
+                                                                   "e": list(self.current_ci[1])}},
             "logged": self.logged.metrics.to_json(),
             "predicted": self.predicted.metrics.to_json(),
             "open_loop": self.open_loop.metrics.to_json(),
@@ -79,6 +86,7 @@ class ReplayResult:
             "what_if": [{**spec, "label": run.label, **run.metrics.to_json()}
                         for spec, run in zip(self.what_if_specs, self.what_if)],
             "explanations": list(self.explanations),
+            "warnings": list(self.warnings),
         }
 
 
@@ -210,10 +218,15 @@ PALETTE = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (204, 121, 167), (213, 
 
 def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at: float | None = None,
            params=None, model_source: str = "fit", radius: float = 10.0, what_ifs: list[dict] | None = None,
-           controller_rate: float | None = 10.0, rmse_periods: int = 3, progress=lambda msg: None) -> ReplayResult:
-    """Replay an incident: see the module docstring. `params` is a VehicleParams or None (fit)."""
+           controller_rate: float | None = 10.0, rmse_periods: int = 3, progress=lambda msg: None,
+           current: tuple[float, float] | None = None, current_source: str | None = None) -> ReplayResult:
+    """Replay an incident: see the module docstring. `params` is a VehicleParams or None (fit
+    the model and the current to the log). With `params` given, `current` (N, E) [m/s] is
+    used as it is (`current_source` says where it came from); without it, the current is
+    estimated from the log with the model held fixed."""
     from estimators.errors import EstimationError, TooLittleData
     from estimators.fit import fit as fit_model
+    from estimators.fit import fit_current
     from sim import MEDUSA, CommandLaw, HomingLaw, effective_switches, equilibrium, limit_cycle, simulate
 
     for need in ("x", "y", "psi", "a_p"):
@@ -244,11 +257,12 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
     progress(f"homing from {fault_at:.1f} s: a0 = {levels.a0:g}, Δa = {levels.da:g}")
     dpsi_hat, dpsi_se, sw_delay = infer_onboard_dpsi(t[post], x[post], y[post], psi_u[post], a_p[post], target_ned, levels)
 
-    # The model.
+    # The model, and the current: each fitted, given, or estimated; where each came from is said.
+    warnings: list[str] = []
     fit_json: dict = {}
     fit_res = None
-    current = (0.0, 0.0)
     delay = 0.0
+    current_ci = None
     if params is None:
         progress("fitting the vehicle's model to the log")
         try:
@@ -256,26 +270,41 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
         except (EstimationError, TooLittleData, ArithmeticError) as exc:
             raise InsufficientDataError(f"the model fit failed: {exc}; give --model FILE.json or --vehicle medusa") from None
         params = fit_res.params
-        current = fit_res.current
+        current, current_ci = fit_res.current, fit_res.current_ci
+        current_source = "fitted with the model"
         delay = fit_res.command_delay
         fit_json = fit_res.to_json()
+        warnings += [f"model fit: {w}" for w in fit_res.warnings]
         model_source = "fit"
+        description = "fitted to this log"
     else:
+        description = "MEDUSA (Table 2 of the paper), not fitted" if model_source == "medusa" else model_source
         fit_json = {"params": params.to_dict(), "source": model_source}
-        # A given model still needs the current: fit it alone from the log's circling
-        from estimators.current import constant_phases, current_from_circles
-
-        phases = constant_phases(t[post], a_p[post], a_s[post])
-        c = current_from_circles(t[post], x[post], y[post], psi_u[post], phases) if phases else None
-        if c is not None:
-            current = (c.n, c.e)
-        fit_json["current"] = {"n": current[0], "e": current[1]}
+        if current is None:
+            progress("estimating the current from the log, the model held fixed")
+            try:
+                # the homing part only: an open-loop replay of the twin-thruster transit before
+                # the fault drifts off in heading (its straight line is held by the onboard
+                # heading loop; open loop it is yaw-unstable), which no current explains
+                cf = fit_current(df, params, t_from=fault_at)
+            except (EstimationError, TooLittleData, ArithmeticError) as exc:
+                raise InsufficientDataError(f"the current could not be estimated with the given model ({exc}); "
+                                            "give it with --current N,E") from None
+            current, current_ci, delay = cf.current, cf.current_ci, cf.command_delay
+            current_source = "estimated from the log, the model held fixed"
+        current = (float(current[0]), float(current[1]))
+    fit_json["current"] = {"n": current[0], "e": current[1]}
     try:
         lc = limit_cycle(params, levels.a0, levels.da, controller_rate=controller_rate)
         model_dpsi = lc.delta_psi
         period = lc.period
     except (ArithmeticError, ValueError):
         lc, model_dpsi, period = None, math.nan, 2 * math.pi / max(equilibrium(params, levels.a0).r, 1e-3)
+
+    if math.isfinite(model_dpsi) and abs(wrap(dpsi_hat - model_dpsi)) > math.radians(90):
+        warnings.append(f"the onboard Δψ̂ inferred from the switches, {math.degrees(dpsi_hat):.1f}°, is more than 90° "
+                        f"from the model's Δψ = {math.degrees(model_dpsi):.1f}°: check the target (the inference "
+                        "takes the bearing to it at every switch)")
 
     # State at the fault.
     i0 = int(np.searchsorted(t, fault_at))
@@ -343,7 +372,7 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
     rmse = float(np.sqrt(np.nanmean(err[window] ** 2))) if np.any(window) else math.nan
     position_error = pd.DataFrame({"t": lt, "error_m": err})
 
-    explanations = explain(current, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, controller_rate, logged,
+    explanations = explain(current, current_ci, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, controller_rate, logged,
                            predicted, what_if_runs, params)
     phases = [(0.0, f"fault: starboard thruster lost ({fault_source}); homing on port at a0 = {levels.a0:g} ± {levels.da:g} %")]
     if logged.metrics.time_to_radius_s is not None:
@@ -365,16 +394,19 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
         what_if=what_if_runs, what_if_specs=specs, position_error=position_error, position_rmse_m=rmse,
         rmse_periods=rmse_periods, radius_m=radius, explanations=explanations, phases=phases,
         start_utc_ns=None if start_ns is None else int(start_ns + fault_at * 1e9), log_table=df,
+        model_description=description, current_source=current_source or "given", current_ci=current_ci,
+        warnings=warnings,
     )
 
 
-def explain(current, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, rate, logged, predicted, what_ifs, params):
+def explain(current, current_ci, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, rate, logged, predicted, what_ifs,
+            params):
     from sim import MEDUSA
 
     out = []
     speed = math.hypot(*current)
-    if fit_res is not None:
-        (n_lo, n_hi), (e_lo, e_hi) = fit_res.current_ci
+    if current_ci is not None:
+        (n_lo, n_hi), (e_lo, e_hi) = current_ci
         significant = not (n_lo <= 0 <= n_hi and e_lo <= 0 <= e_hi)
     else:
         significant = speed > 0.005
@@ -385,7 +417,7 @@ def explain(current, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, rate, logge
         off = math.degrees(wrap(dpsi_hat - model_dpsi))
         if abs(off) > max(5.0, 2 * math.degrees(dpsi_se)):
             cal = next((w for w in what_ifs if w.label.startswith("what if Δψ̂") and "model" in w.label), None)
-            line = (f"onboard Δψ̂ = {math.degrees(dpsi_hat):.1f}° is off by {off:+.1f}° from the calibrated "
+            line = (f"onboard Δψ̂ = {math.degrees(dpsi_hat):.1f}° is off by {off:+.1f}° from the model's "
                     f"Δψ = {math.degrees(model_dpsi):.1f}° (a0 = {levels.a0:g}, Δa = {levels.da:g}, "
                     f"{'continuous' if rate is None else f'{rate:g} Hz'})")
             if cal is not None and cal.metrics.time_to_radius_s is not None and logged.metrics.time_to_radius_s is not None:
