@@ -19,6 +19,12 @@ from .regression import fit_drift, segment_centroids, slope_covariance
 from .spiral import Switches, find_switches, switching_axis, wrap
 
 MIN_PERIODS = 3
+MAX_AXIS_SPREAD_DEG = 20.0  # up-switch headings of a spiral about a fixed axis spread by a few degrees
+AXIS_TOLERANCE_DEG = 3.0  # a given axis may differ from the inferred one by 3 se plus this
+
+
+class NotASpiral(TooLittleData):
+    """The switching axis moves (a homing run): there is no fixed-axis spiral to calibrate."""
 
 
 @dataclass(frozen=True)
@@ -177,27 +183,38 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         raise TooLittleData("the spiral does not drift at all")
     course = math.atan2(vy, vx)
 
-    # The switching axis.
-    if axis is None:
-        ax = switching_axis(t, psi_u, Switches(sw.up[first:], sw.down[sw.down > bounds[0]], sw.source, sw.levels))
-        sigma, sigma_se, delay = ax.sigma, ax.sigma_se, ax.delay_s
-        if ax.spread > math.radians(20):
-            warnings.append(f"the headings at the up-switches spread by {math.degrees(ax.spread):.0f}°: the switching axis "
-                            "is not constant (a homing run?); Δψ is not well defined")
-        # The solve assumes one delay at both kinds of switch. A discrete controller acts on
-        # its first tick after the crossing, and its orbit need not sample the tick's phase
-        # evenly, so the mean delays at up- and down-switches can differ by a fraction of a
-        # sample: MEDUSA's 10 Hz orbit (law 11, a0 45, da 15) shows 0.058 s against
-        # 0.041 s, 0.17 of the interval, which biases sigma by 0.25 deg. A difference d
-        # moves sigma by r_lo r_hi d / (r_hi - r_lo); it is counted with an sd of a sixth of
-        # the log's sampling interval (the orbit's phases mixed over the ticks give less, a
-        # locked orbit up to interval / sqrt 6), or 0.15 s when the switches come from the
-        # heading, whose yaw response differs between rising and falling.
-        r_lo, r_hi = ax.rates
-        gain = abs(r_lo * r_hi / (r_hi - r_lo)) if math.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
-        mismatch = 0.15 if sw.source == "heading" else float(np.median(np.diff(t))) / 6
-        sigma_se = math.hypot(sigma_se, gain * mismatch)
-    else:
+    # The switching axis, inferred from the switches even when it is given: a given axis
+    # the switches contradict is a typo (or radians), not a calibration.
+    ax = switching_axis(t, psi_u, Switches(sw.up[first:], sw.down[sw.down > bounds[0]], sw.source, sw.levels))
+    if ax.spread > math.radians(MAX_AXIS_SPREAD_DEG):
+        raise NotASpiral(f"the headings at the up-switches spread by {math.degrees(ax.spread):.0f}°: the switching "
+                         "axis is not constant, as in a homing run (law 23-24); Δψ is calibrated from a spiral "
+                         "about a fixed axis (law 11 or 22)")
+    sigma, sigma_se, delay = ax.sigma, ax.sigma_se, ax.delay_s
+    # The solve assumes one delay at both kinds of switch. A discrete controller acts on
+    # its first tick after the crossing, and its orbit need not sample the tick's phase
+    # evenly, so the mean delays at up- and down-switches can differ by a fraction of a
+    # sample: MEDUSA's 10 Hz orbit (law 11, a0 45, da 15) shows 0.058 s against
+    # 0.041 s, 0.17 of the interval, which biases sigma by 0.25 deg. A difference d
+    # moves sigma by r_lo r_hi d / (r_hi - r_lo); it is counted with an sd of a sixth of
+    # the log's sampling interval (the orbit's phases mixed over the ticks give less, a
+    # locked orbit up to interval / sqrt 6), or 0.15 s when the switches come from the
+    # heading, whose yaw response differs between rising and falling.
+    r_lo, r_hi = ax.rates
+    gain = abs(r_lo * r_hi / (r_hi - r_lo)) if math.isfinite(r_hi - r_lo) and abs(r_hi - r_lo) > 1e-3 else 0.0
+    mismatch = 0.15 if sw.source == "heading" else float(np.median(np.diff(t))) / 6
+    sigma_se = math.hypot(sigma_se, gain * mismatch)
+    if axis is not None:
+        off = abs(float(wrap(float(axis) - sigma)))
+        tol = 3 * sigma_se + math.radians(AXIS_TOLERANCE_DEG)
+        if not off <= tol:
+            hint = ""
+            if abs(axis) <= 2 * math.pi and abs(float(wrap(math.radians(math.degrees(axis) * 180 / math.pi) - sigma))) <= tol:
+                hint = f"; {math.degrees(axis):g} looks like radians ({math.degrees(axis) * 180 / math.pi:.1f}°): the axis is in degrees"
+            raise EstimationError(f"--axis {math.degrees(axis):g}° disagrees with the switching axis the switches show, "
+                                  f"{math.degrees(sigma):.2f}° ± {math.degrees(sigma_se):.2f}° (off by "
+                                  f"{math.degrees(off):.1f}°, more than {math.degrees(tol):.1f}°){hint}; leave --axis out "
+                                  "to use the inferred one")
         sigma, sigma_se, delay = float(axis), 0.0, math.nan
     dpsi = float(wrap(course - sigma))
     var_course = (vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov_xy) / speed**4

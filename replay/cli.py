@@ -43,8 +43,9 @@ class Num(click.ParamType):
         self.name = "integer" if integer else "number"
 
     def describe(self) -> str:
-        lo = "" if self.lo is None else f"{'>' if self.open_lo else '>='} {self.lo:g}"
-        hi = "" if self.hi is None else f"<= {self.hi:g}"
+        f = (lambda v: f"{int(v):d}") if self.integer else (lambda v: f"{v:g}")
+        lo = "" if self.lo is None else f"{'>' if self.open_lo else '>='} {f(self.lo)}"
+        hi = "" if self.hi is None else f"<= {f(self.hi)}"
         return " and ".join(x for x in (lo, hi) if x) + (f" {self.unit}" if self.unit else "")
 
     def convert(self, value, param, ctx):
@@ -59,7 +60,8 @@ class Num(click.ParamType):
         ok = math.isfinite(v) and (self.lo is None or (v > self.lo if self.open_lo else v >= self.lo)) \
             and (self.hi is None or v <= self.hi)
         if not ok:
-            self.fail(f"expected a finite number {self.describe()}, got {value!r}", param, ctx)
+            self.fail(f"expected a {'whole' if self.integer else 'finite'} number {self.describe()}, got {value!r}",
+                      param, ctx)
         return v
 
     def get_metavar(self, param, ctx=None):  # click 8.1 and 8.2 signatures
@@ -408,8 +410,11 @@ def _estimate(fn, *args, **kwargs):
     except EstimationError as exc:
         raise BadInputError(str(exc)) from None
     except TooLittleData as exc:
+        from estimators.calibrate import NotASpiral
+
         err = InsufficientDataError(str(exc))
         err.partial = exc.partial
+        err.homing = isinstance(exc, NotASpiral)
         raise err from None
     except ArithmeticError as exc:
         raise InsufficientDataError(f"the estimate failed: {exc}") from None
@@ -441,6 +446,9 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
         cal = _estimate(run_calibration, res.table, t_from, t_to,
                         axis=math.radians(axis_deg) if axis_deg is not None else None)
     except InsufficientDataError as exc:
+        if getattr(exc, "homing", False):
+            exc.args = (f"{exc}; nothing to load onboard from this log: `auv-replay replay {' '.join(log_paths)}` "
+                        "replays a homing run",)
         partial = getattr(exc, "partial", {})
         if as_json and partial:
             keys = ("delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
@@ -607,6 +615,8 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     detect_format([Path(p) for p in log_paths])  # a folder of several logs is refused before any work
     first = Path(log_paths[0])
     if rrd is not None:
+        if not rrd.strip():
+            raise BadInputError("--rrd: empty path; give a file name ending in .rrd, or leave --rrd out for LOG.rrd")
         rrd_path = Path(rrd)
     elif first.is_file():
         rrd_path = first.with_suffix(".rrd")

@@ -339,7 +339,8 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
     open_loop = run("predicted (logged commands)", CommandLaw(cmd_t, np.nan_to_num(a_p[post]), np.nan_to_num(a_s[post])),
                     current, PALETTE[1], rate=None)
     specs = [dict(s) for s in (what_ifs or [])]
-    if lc is not None and not any("dpsi" in s and len(s) == 1 for s in specs):
+    # the model's own Δψ is always tried, unless a given what-if already is that run
+    if lc is not None and not any(set(s) == {"dpsi"} and abs(s["dpsi"] - math.degrees(model_dpsi)) < 0.05 for s in specs):
         specs.append({"dpsi": math.degrees(model_dpsi), "auto": "the model's own Δψ"})
     what_if_runs = []
     for k, spec in enumerate(specs):

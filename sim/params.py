@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+MAX_PARAM_MAGNITUDE = 1e6  # SI; a ship's mass is 1e7 kg, a MEDUSA's 37 kg
+
 PARAM_NAMES = ("L", "m_u", "m_v", "m_r", "K", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr")
 
 
@@ -85,6 +87,16 @@ class VehicleParams:
                 values[n] = float(data[n])
             except (TypeError, ValueError):
                 raise ValueError(f"vehicle parameter {n} must be a number, got {data[n]!r}") from None
+        # A file is untrusted: the magnitudes of a vehicle a person can launch, and damping on
+        # every axis (with none, a command accelerates the model without bound).
+        for n, v in values.items():
+            if math.isfinite(v) and not abs(v) <= MAX_PARAM_MAGNITUDE:
+                raise ValueError(f"vehicle parameter {n} = {v:g} is beyond {MAX_PARAM_MAGNITUDE:g} in magnitude: "
+                                 "not a vehicle's")
+        for lin, quad in (("X_u", "X_uu"), ("Y_v", "Y_vv"), ("N_r", "N_rr")):
+            if values[lin] == 0 and values[quad] == 0:
+                raise ValueError(f"vehicle parameters {lin} and {quad} are both 0: the model has no damping on that "
+                                 "axis, so its speed grows without bound")
         return cls(**values)
 
     def scaled(self, **factors: float) -> "VehicleParams":

@@ -30,9 +30,14 @@ def detect_format(paths: list[Path]) -> str:
     if p.is_dir():
         if any(p.glob("*.bag")):
             return "ros1"
-        if any(p.glob("*.mcap")):
-            raise BadInputError(f"{p}: a ROS 2 bag folder; pass its .mcap file")
-        raise BadInputError(f"{p}: folder holds no .bag or .mcap file")
+        logs = sorted(q.name for q in p.iterdir() if q.suffix.lower() in FORMATS and q.is_file())
+        if (p / "metadata.yaml").exists() and logs:
+            raise BadInputError(f"{p}: a ROS 2 bag folder; pass its file {logs[0]}")
+        if logs:
+            shown = ", ".join(logs[:8]) + (f" and {len(logs) - 8} more" if len(logs) > 8 else "")
+            raise BadInputError(f"{p}: a folder of {len(logs)} log(s) ({shown}); pass one of them "
+                                "(only ROS 1 split bags are read as a folder)")
+        raise BadInputError(f"{p}: folder holds no log (.bag, .mcap, .csv)")
     fmt = FORMATS.get(p.suffix.lower())
     if fmt:
         return fmt

@@ -13,7 +13,11 @@ import pandas as pd
 from ..errors import BadInputError
 from . import geo
 from .adapters import ADAPTERS, PORT_RE, STARBOARD_RE, Float64Adapter
-from .table import DEFAULT_MAX_GAP_S, Recovery, Stream, clean_times, detect_heading_units, merge, sha256
+from .table import (BOUNDS, DEFAULT_MAX_GAP_S, Recovery, Stream, clean_times, detect_heading_units, drop_nonphysical,
+                    find_time_reset, merge, sha256)
+
+UNITS = {"x": "m", "y": "m", "psi": "rad", "u": "m/s", "v": "m/s", "r": "rad/s", "a_p": "%", "a_s": "%",
+         "lat": "deg", "lon": "deg"}
 
 log = logging.getLogger("auv_replay")
 
@@ -158,6 +162,15 @@ def assemble(
     sources: dict[str, str] = {}
 
     def feed(col: str, st: Stream, values: np.ndarray, role: str) -> None:
+        reset = find_time_reset(st.t_ns)
+        if reset is not None:
+            raise BadInputError(f"{label}: {st.source}: time jumps back by {reset[1]:,.1f} s at sample {reset[0]} "
+                                "(a clock reset: two runs on overlapping clocks), so the log is refused rather "
+                                f"than merged; split it at that sample and read each part")
+        values, n_bad = drop_nonphysical(col, st.t_ns, values)
+        if n_bad:
+            warnings.append(f"{st.source}: {n_bad} non-physical {col} sample(s) dropped (infinite, beyond "
+                            f"{BOUNDS[col]:g} {UNITS[col]}, or a position spike)")
         if not np.any(np.isfinite(values)):
             return  # the message carries the field but the vehicle did not measure it
         feeds[col] = Stream(st.source, st.kind, st.t_ns, {col: values})
@@ -215,6 +228,12 @@ def assemble(
         # comment says: detect from the values unless forced. Quaternions are radians.
         documented = (heading_units_default or {}).get(head.source)
         psi = head.data["psi"]
+        with np.errstate(invalid="ignore"):
+            absurd = np.isinf(psi) | (np.abs(psi) > BOUNDS["psi"])
+        if absurd.any():  # before the unit detection, which one absurd value would sway
+            psi = np.where(absurd, np.nan, psi)
+            warnings.append(f"{head.source}: {int(absurd.sum())} non-physical heading sample(s) dropped (infinite or "
+                            f"beyond {BOUNDS['psi']:g})")
         units_used = "rad"
         if documented is not None:
             try:

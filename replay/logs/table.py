@@ -93,6 +93,59 @@ def sha256(path: Path) -> str:
     return fut.result() if fut is not None else _sha256(Path(path))
 
 
+# Physical bounds of the canonical columns (SI, after unit conversion; the heading also
+# before it, in either unit). A sample outside them is a logging fault, never motion: a
+# position of 1e20 m moved a calibrated Δψ by 26° with a tight interval.
+BOUNDS = {"x": 1e7, "y": 1e7, "psi": 1e6, "u": 50.0, "v": 50.0, "r": 50.0, "a_p": 1e4, "a_s": 1e4,
+          "lat": 90.0, "lon": 180.0}
+# A position sample further than this from both neighbours, out and back, is a spike no
+# vehicle flies (GPS multipath jumps of 5-30 m are noise and stay).
+SPIKE_M = 100.0
+SPIKE_SPEED = 20.0  # m/s
+
+
+def drop_nonphysical(col: str, t_ns: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, int]:
+    """`v` with non-physical samples (inf, beyond BOUNDS, position spikes) set to NaN, and
+    how many there were."""
+    bad = np.isinf(v)
+    lim = BOUNDS.get(col)
+    if lim is not None:
+        with np.errstate(invalid="ignore"):
+            bad |= np.abs(v) > lim
+    if col in ("x", "y") and v.size >= 3:
+        ok = np.nonzero(np.isfinite(v) & ~bad)[0]
+        if ok.size >= 3:
+            w, tw = v[ok], t_ns[ok].astype(np.float64) / 1e9
+            d1, d2 = w[1:-1] - w[:-2], w[1:-1] - w[2:]
+            l1 = SPIKE_M + SPIKE_SPEED * np.abs(tw[1:-1] - tw[:-2])
+            l2 = SPIKE_M + SPIKE_SPEED * np.abs(tw[2:] - tw[1:-1])
+            spike = (np.abs(d1) > l1) & (np.abs(d2) > l2) & (np.sign(d1) == np.sign(d2))
+            bad[ok[1:-1][spike]] = True
+    n = int(np.count_nonzero(bad))
+    if n:
+        v = v.copy()
+        v[bad] = np.nan
+    return v, n
+
+
+RESET_BACK_S = 1.0
+
+
+def find_time_reset(t_ns: np.ndarray) -> tuple[int, float] | None:
+    """(sample index, seconds) of a clock reset: the times, in the order the log holds them,
+    jump back by more than RESET_BACK_S once or twice and run forward otherwise. A log whose
+    samples are merely out of order (many small or scattered steps back) is no reset: it is
+    sorted as before."""
+    if t_ns.size < 3:
+        return None
+    d = np.diff(t_ns)
+    back = np.nonzero(d < -RESET_BACK_S * 1e9)[0]
+    if back.size == 0 or back.size > 2 or np.count_nonzero(d < 0) > max(2, t_ns.size // 100):
+        return None
+    i = int(back[0])
+    return i + 1, float(-d[i] / 1e9)
+
+
 def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
     """Sort by time, drop duplicates and rows whose values are all NaN.
 
