@@ -300,7 +300,9 @@ class _Problem:
             logs["L"] = math.log(self.arm)
         for n in PER_ARM:
             logs[n] = logs[n] + logs["L"]
-        vals = {name: SIGNS.get(name, 1) * math.exp(min(v, 30.0)) for name, v in logs.items()}
+        # both ends clamped: a step of the optimiser far down a flat direction (the arm) must
+        # not underflow a parameter to 0, which no model has
+        vals = {name: SIGNS.get(name, 1) * math.exp(min(max(v, -30.0), 30.0)) for name, v in logs.items()}
         g = len(self.free)
         return VehicleParams(K=self.K, **vals), (float(th[g]), float(th[g + 1])), float(th[g + 2])
 

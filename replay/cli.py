@@ -279,7 +279,7 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
             log.warning("--current: %.3f m/s is at least the vehicle's drift speed V_f = %.3f m/s at a0=%g, da=%g; "
                         "it cannot make headway against it", math.hypot(*cur), v_f, a0, da)
     to_mcap = str(output).lower().endswith(".mcap")
-    rows = duration * max(output_rate, *((20.0, 2 * gps_rate, 2 * compass_rate, 2 * command_rate) if to_mcap else ()))
+    rows = duration * max((output_rate, *((20.0, 2 * gps_rate, 2 * compass_rate, 2 * command_rate) if to_mcap else ())))
     if rows > MAX_SIM_ROWS:
         raise BadInputError(f"--duration {duration:g} s at {rows / duration:g} rows per second is {rows:,.0f} rows; "
                             f"at most {MAX_SIM_ROWS:,} (shorten --duration or lower --output-rate and the sensor rates)")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import mmap
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -278,14 +279,19 @@ class McapLog:
     def __init__(self, path: Path):
         self.path = path
         self._file = open(path, "rb")
-        size = path.stat().st_size
-        self.size = size
-        self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
-        self.scan = scan(self.buf, size, str(path))
-        self._inline_done = False
-        self._inline_counts: dict[int, int] = {}
-        self._inline_times: dict[int, tuple[int, int]] = {}
-        self._ensure_channels()
+        self.buf = b""
+        try:
+            size = os.fstat(self._file.fileno()).st_size
+            self.size = size
+            self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+            self.scan = scan(self.buf, size, str(path))
+            self._inline_done = False
+            self._inline_counts: dict[int, int] = {}
+            self._inline_times: dict[int, tuple[int, int]] = {}
+            self._ensure_channels()
+        except BaseException:  # a file that is refused is closed, not left to the collector
+            self.close()
+            raise
 
     def close(self) -> None:
         if isinstance(self.buf, mmap.mmap):
