@@ -3,6 +3,7 @@ what the README says with the command it gives."""
 import hashlib
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -33,10 +34,13 @@ def digest(p: Path) -> dict:
 
 
 def test_the_script_regenerates_the_samples_exactly(tmp_path):
-    res = subprocess.run([sys.executable, str(SAMPLES / "make_samples.py"), str(tmp_path)], capture_output=True, text=True)
+    # from a cold numba cache: with fastmath, a cold and a warm cache once wrote other bytes
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    res = subprocess.run([sys.executable, str(SAMPLES / "make_samples.py"), str(tmp_path / "out")], capture_output=True,
+                         text=True, env=env)
     assert res.returncode == 0, res.stderr
     for name in FILES:
-        assert digest(tmp_path / name) == digest(SAMPLES / name), name
+        assert digest(tmp_path / "out" / name) == digest(SAMPLES / name), name
 
 
 def test_the_incident_replays_as_the_readme_says(tmp_path):
