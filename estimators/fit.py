@@ -605,7 +605,6 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     # covered the truth in well under half of the trials.
     k_seg = len(prob.idx)
     cov = _cluster_covariance(sol.jac, sol.fun, k_seg)
-    n = cov.shape[0]
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     g = len(prob.free)
     G = prob.log_params_jacobian()

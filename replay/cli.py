@@ -68,16 +68,6 @@ class Num(click.ParamType):
         return "INT" if self.integer else "FLOAT"
 
 
-def _num(text: str, option: str, lo: float, hi: float, unit: str) -> float:
-    try:
-        v = float(text)
-    except (TypeError, ValueError):
-        v = math.nan
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise BadInputError(f"{option}: expected a finite number from {lo:g} to {hi:g} {unit}, got {text!r}")
-    return v
-
-
 MAX_CONTROLLER_HZ = 1000.0
 MAX_SIM_ROWS = 5_000_000  # 9 float64 columns: 360 MB
 

@@ -227,7 +227,7 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
     from estimators.errors import EstimationError, TooLittleData
     from estimators.fit import fit as fit_model
     from estimators.fit import fit_current
-    from sim import MEDUSA, CommandLaw, HomingLaw, effective_switches, equilibrium, limit_cycle, simulate
+    from sim import CommandLaw, HomingLaw, effective_switches, equilibrium, limit_cycle, simulate
 
     for need in ("x", "y", "psi", "a_p"):
         if need not in df.columns:
