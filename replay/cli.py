@@ -178,6 +178,10 @@ def check_inputs(log_paths) -> None:
     missing = [str(p) for p in log_paths if not Path(p).exists()]
     if missing:
         raise BadInputError(f"{', '.join(missing)}: no such file or folder (the log to read)")
+    for p in log_paths:
+        p = Path(p)
+        if not (p.is_file() or p.is_dir()):
+            raise BadInputError(f"{p}: not a regular file (a device, a FIFO or a socket); copy the log to a file first")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -378,7 +382,7 @@ def ingest(log_paths, topics, columns, heading_units, time_units, origin, utm_zo
     from .io_util import atomic_path
     from .logs import open_log
 
-    out, suffix = check_output(output, (".parquet", ".csv"))
+    out, suffix = check_output(output, (".parquet", ".csv"), inputs=log_paths)
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
     df = res.table
@@ -496,7 +500,7 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
         fix_map = {}
     if not sep or not fix_map or not all(math.isfinite(v) and v != 0 for v in fix_map.values()):
         raise BadInputError(f"--fix: expected NAME=VALUE like K=0.0036, got {fix!r}")
-    out = check_output(output, (".json",))[0] if output else None
+    out = check_output(output, (".json",), inputs=log_paths)[0] if output else None
     if not segment > 10:
         raise BadInputError(f"--segment: must be longer than 10 s, got {segment}")
     if arm is not None and not (arm > 0 and math.isfinite(arm)):
@@ -612,7 +616,7 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
         rrd_path = first.with_suffix(".rrd")
     else:
         rrd_path = first.parent / (first.resolve().name + ".rrd")
-    check_output(rrd_path, (".rrd",), "--rrd")
+    check_output(rrd_path, (".rrd",), "--rrd", inputs=log_paths)
     progress(f"ingesting {', '.join(log_paths)}")
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res_log = open_log(list(log_paths), ov)

@@ -7,12 +7,27 @@ import tempfile
 from pathlib import Path
 
 
-def check_output(output: str | Path, allowed: tuple[str, ...], option: str = "-o") -> tuple[Path, str]:
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)  # symlinks and hard links included
+    except OSError:
+        return False
+
+
+def check_output(output: str | Path, allowed: tuple[str, ...], option: str = "-o",
+                 inputs: list | tuple = ()) -> tuple[Path, str]:
     """The output path and its suffix, or a one-line error naming the option, what it
-    accepts, or the missing folder."""
+    accepts, the missing folder, or the input it would overwrite."""
     from .errors import BadInputError
 
     path = Path(output)
+    for inp in inputs:
+        inp = Path(inp)
+        victims = sorted(inp.iterdir()) if inp.is_dir() else [inp]
+        for v in victims:
+            if path.exists() and _same_file(path, v):
+                raise BadInputError(f"{option} {path}: that is the input log {v}; it would be overwritten, so "
+                                    "nothing was done: write elsewhere")
     if not str(output).strip():
         raise BadInputError(f"{option}: empty path; give a file name ending in {' or '.join(allowed)}")
     suffix = path.suffix.lower()

@@ -62,6 +62,10 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise BadInputError(f"{', '.join(missing)}: no such file")
+    odd = [str(p) for p in paths if not (p.is_file() or p.is_dir())]
+    if odd:
+        raise BadInputError(f"{', '.join(odd)}: not a regular file (a device, a FIFO or a socket); copy the log to a "
+                            "file first")
     fmt = detect_format(paths)
     from .table import start_hashing
 

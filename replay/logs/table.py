@@ -76,15 +76,32 @@ _HASHES: dict = {}
 
 def start_hashing(paths) -> None:
     """Hash the input files on a background thread (hashlib releases the GIL), so a large log
-    is hashed while it is parsed."""
-    from concurrent.futures import ThreadPoolExecutor
+    is hashed while it is parsed. Regular files only, and a daemon thread: it never keeps the
+    process alive after the command has ended (an error included)."""
+    import threading
+    from concurrent.futures import Future
 
-    pool = ThreadPoolExecutor(max_workers=1)
+    todo = []
     for p in paths:
-        key = (str(p), Path(p).stat().st_mtime_ns, Path(p).stat().st_size)
+        p = Path(p)
+        if not p.is_file():
+            continue
+        st = p.stat()
+        key = (str(p), st.st_mtime_ns, st.st_size)
         if key not in _HASHES:
-            _HASHES[key] = pool.submit(_sha256, Path(p))
-    pool.shutdown(wait=False)
+            fut: Future = Future()
+            _HASHES[key] = fut
+            todo.append((p, fut))
+
+    def work():
+        for p, fut in todo:
+            try:
+                fut.set_result(_sha256(p))
+            except BaseException as exc:  # noqa: BLE001 (handed to the reader of the future)
+                fut.set_exception(exc)
+
+    if todo:
+        threading.Thread(target=work, name="auv-replay-sha256", daemon=True).start()
 
 
 def sha256(path: Path) -> str:
