@@ -208,9 +208,10 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         off = abs(float(wrap(float(axis) - sigma)))
         tol = 3 * sigma_se + math.radians(AXIS_TOLERANCE_DEG)
         if not off <= tol:
+            typed = math.degrees(axis)  # the number the user gave; read as radians, it is this angle
             hint = ""
-            if abs(axis) <= 2 * math.pi and abs(float(wrap(math.radians(math.degrees(axis) * 180 / math.pi) - sigma))) <= tol:
-                hint = f"; {math.degrees(axis):g} looks like radians ({math.degrees(axis) * 180 / math.pi:.1f}°): the axis is in degrees"
+            if abs(typed) <= 2 * math.pi and abs(float(wrap(typed - sigma))) <= tol:
+                hint = f"; {typed:g} looks like radians ({math.degrees(typed):.1f}°): the axis is in degrees"
             raise EstimationError(f"--axis {math.degrees(axis):g}° disagrees with the switching axis the switches show, "
                                   f"{math.degrees(sigma):.2f}° ± {math.degrees(sigma_se):.2f}° (off by "
                                   f"{math.degrees(off):.1f}°, more than {math.degrees(tol):.1f}°){hint}; leave --axis out "

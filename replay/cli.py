@@ -174,14 +174,11 @@ def dumps(obj, indent: int | None = 2) -> str:
 
 
 def check_inputs(log_paths) -> None:
-    """The inputs exist before anything else is looked at (an output path included)."""
-    missing = [str(p) for p in log_paths if not Path(p).exists()]
-    if missing:
-        raise BadInputError(f"{', '.join(missing)}: no such file or folder (the log to read)")
-    for p in log_paths:
-        p = Path(p)
-        if not (p.is_file() or p.is_dir()):
-            raise BadInputError(f"{p}: not a regular file (a device, a FIFO or a socket); copy the log to a file first")
+    """The inputs exist and are files or folders before anything else is looked at (an
+    output path included)."""
+    from .logs import check_paths
+
+    check_paths([Path(p) for p in log_paths])
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -236,10 +233,6 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
     sn, se, spsi = _floats(start, 3, "--start", "N,E,PSI_DEG (metres, metres, degrees)")
     cur = _floats(current, 2, "--current", "N,E in m/s")
     tgt = _floats(target, 2, "--target", "N,E in metres") if target is not None else None
-    if not duration > 0:
-        raise BadInputError(f"--duration: must be positive, got {duration}")
-    if not output_rate > 0:
-        raise BadInputError(f"--output-rate: must be positive, got {output_rate}")
     if law != "constant":
         from sim.laws import check_switching
 
@@ -281,14 +274,6 @@ def simulate(vehicle, law, a0, da, dpsi, axis, target, start, current, duration,
     if to_mcap:
         from sim.sensors import SensorConfig
 
-        for opt, value in (("--gps-rate", gps_rate), ("--compass-rate", compass_rate), ("--command-rate", command_rate)):
-            if not value > 0:
-                raise BadInputError(f"{opt}: must be a positive rate in Hz, got {value}")
-        for opt, value in (("--gps-noise", gps_noise), ("--compass-noise", compass_noise), ("--gps-dropouts", gps_dropouts)):
-            if not value >= 0:
-                raise BadInputError(f"{opt}: must be >= 0, got {value}")
-        if dvl_rate is not None and not dvl_rate > 0:
-            raise BadInputError(f"--dvl-rate: must be a positive rate in Hz, got {dvl_rate}")
         sensors = SensorConfig(gps_rate=gps_rate, gps_noise_m=gps_noise, gps_dropout_rate_per_min=gps_dropouts,
                                compass_rate=compass_rate, compass_noise_rad=math.radians(compass_noise),
                                dvl_rate=dvl_rate, command_rate=command_rate)
@@ -501,10 +486,6 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
     if not sep or not fix_map or not all(math.isfinite(v) and v != 0 for v in fix_map.values()):
         raise BadInputError(f"--fix: expected NAME=VALUE like K=0.0036, got {fix!r}")
     out = check_output(output, (".json",), inputs=log_paths)[0] if output else None
-    if not segment > 10:
-        raise BadInputError(f"--segment: must be longer than 10 s, got {segment}")
-    if arm is not None and not (arm > 0 and math.isfinite(arm)):
-        raise BadInputError(f"--arm: the thruster arm is a positive length in metres, got {arm}")
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
     f = _estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to, arm=arm)

@@ -53,19 +53,25 @@ def detect_format(paths: list[Path]) -> str:
     raise BadInputError(f"{p}: unknown log format {p.suffix or '(no extension)'}; readable are .mcap, .bag, .csv")
 
 
+def check_paths(paths: list[Path]) -> None:
+    """Every input exists and is a regular file or a folder: a device or a FIFO would be read
+    forever (or hang), whatever its name."""
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise BadInputError(f"{', '.join(missing)}: no such file or folder (the log to read)")
+    odd = [str(p) for p in paths if not (p.is_file() or p.is_dir())]
+    if odd:
+        raise BadInputError(f"{', '.join(odd)}: not a regular file (a device, a FIFO or a socket); copy the log to a "
+                            "file first")
+
+
 def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> LogResult:
     """Read a log (a file, a split set of bags, or a folder) into the canonical table."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = [Path(p) for p in paths]
     overrides = overrides or Overrides()
-    missing = [str(p) for p in paths if not p.exists()]
-    if missing:
-        raise BadInputError(f"{', '.join(missing)}: no such file")
-    odd = [str(p) for p in paths if not (p.is_file() or p.is_dir())]
-    if odd:
-        raise BadInputError(f"{', '.join(odd)}: not a regular file (a device, a FIFO or a socket); copy the log to a "
-                            "file first")
+    check_paths(paths)
     fmt = detect_format(paths)
     from .table import start_hashing
 
@@ -101,5 +107,5 @@ def read_log(paths, **overrides) -> pd.DataFrame:
     return open_log(paths, Overrides(**overrides)).table
 
 
-__all__ = ["read_log", "open_log", "Overrides", "LogResult", "TopicInfo", "CANONICAL_COLUMNS", "parse_role_map",
+__all__ = ["read_log", "open_log", "check_paths", "Overrides", "LogResult", "TopicInfo", "CANONICAL_COLUMNS", "parse_role_map",
            "detect_format"]

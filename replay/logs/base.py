@@ -228,11 +228,9 @@ def assemble(
         # comment says: detect from the values unless forced. Quaternions are radians.
         documented = (heading_units_default or {}).get(head.source)
         psi = head.data["psi"]
-        with np.errstate(invalid="ignore"):
-            absurd = np.isinf(psi) | (np.abs(psi) > BOUNDS["psi"])
-        if absurd.any():  # before the unit detection, which one absurd value would sway
-            psi = np.where(absurd, np.nan, psi)
-            warnings.append(f"{head.source}: {int(absurd.sum())} non-physical heading sample(s) dropped (infinite or "
+        psi, n_absurd = drop_nonphysical("psi", head.t_ns, psi)
+        if n_absurd:  # before the unit detection, which one absurd value would sway
+            warnings.append(f"{head.source}: {n_absurd} non-physical heading sample(s) dropped (infinite or "
                             f"beyond {BOUNDS['psi']:g})")
         units_used = "rad"
         if documented is not None:
