@@ -5,10 +5,12 @@ forever (or hung), and `ingest t.csv -o t.csv` once replaced the field log."""
 import hashlib
 import os
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,3 +71,200 @@ def test_a_fifo_is_refused_without_hanging(tmp_path):
     os.mkfifo(fifo)
     res = cli("calibrate", fifo, cwd=tmp_path, timeout=30)
     assert res.returncode == 2 and "not a regular file" in res.stderr, res.stderr
+
+
+# --- decompression bombs and lying lengths: memory bounded by what the file can hold ------
+
+PEAK_LIMIT_MB = 500
+
+
+def run_bounded(args, cwd, timeout=120):
+    """(exit code, stderr, peak RSS in MB) of the CLI, measured by a wrapper process whose
+    only child is the CLI (RUSAGE_CHILDREN is then that child's alone)."""
+    wrapper = ("import os,subprocess,sys,resource;"
+               "p=subprocess.run(sys.argv[1:]);"
+               "sys.stdout.write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss));"
+               "sys.exit(p.returncode)")
+    res = subprocess.run([sys.executable, "-c", wrapper, sys.executable, "-m", "replay.cli", *map(str, args)],
+                         capture_output=True, text=True, cwd=cwd, timeout=timeout)
+    return res.returncode, res.stderr, int(res.stdout.strip().splitlines()[-1]) / 1024
+
+
+def zeros_compressed(compression: str, n_bytes: int) -> bytes:
+    """n_bytes of zeros through the codec's own streaming compressor."""
+    import bz2
+
+    import lz4.frame
+    import zstandard
+
+    block = bytes(1 << 20)
+    if compression == "zstd":
+        c = zstandard.ZstdCompressor().compressobj()
+        return b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
+    if compression == "lz4":
+        c = lz4.frame.LZ4FrameCompressor()
+        return c.begin() + b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
+    c = bz2.BZ2Compressor(9)
+    return b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
+
+
+def official_mcap(path: Path, compression: str) -> tuple[int, int]:
+    """An MCAP from mcap's own Writer: one chunk of 6 MB of incompressible messages. Returns
+    the chunk's (offset, length) as mcap's own reader finds them in the summary."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from replay.logs.msgdefs import definition
+
+    rng = np.random.default_rng(0)
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=64 << 20, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression])
+        w.start()
+        # a navigation topic, so that the reader must open the chunk (a topic without a role
+        # is never inflated)
+        sid = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", definition("nav_msgs/Odometry").encode())
+        cid = w.register_channel("/medusa/odom", "cdr", sid)
+        for k in range(12):
+            w.add_message(cid, log_time=k * 10**9, data=rng.bytes(512 * 1024), publish_time=k * 10**9)
+        w.finish()
+    with open(path, "rb") as f:
+        ci = make_reader(f).get_summary().chunk_indexes[0]
+    return ci.chunk_start_offset, ci.chunk_length
+
+
+def patch_mcap_chunk(path: Path, offset: int, payload: bytes, declared: int) -> None:
+    """The chunk's records replaced in place by `payload` (zero-padded to their length), its
+    declared uncompressed size set, its CRC cleared: the file stays well framed."""
+    buf = bytearray(path.read_bytes())
+    p = offset + 1 + 8 + 16  # opcode, length, message start and end times
+    struct.pack_into("<QI", buf, p, declared, 0)
+    clen = struct.unpack_from("<I", buf, p + 12)[0]
+    q = p + 12 + 4 + clen
+    rlen = struct.unpack_from("<Q", buf, q)[0]
+    assert len(payload) <= rlen
+    buf[q + 8:q + 8 + rlen] = payload + bytes(rlen - len(payload))
+    path.write_bytes(bytes(buf))
+
+
+@pytest.fixture(scope="module")
+def bombs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bombs")
+    z10 = zeros_compressed("zstd", 10 << 30)  # 10 GiB of zeros in about 320 KB
+    cases = {}
+    p = d / "zstd_10g.mcap"  # declares and inflates to 10 GiB
+    off, _ = official_mcap(p, "zstd")
+    patch_mcap_chunk(p, off, z10, 10 << 30)
+    cases["zstd declaring 10 GiB"] = p
+    p = d / "zstd_truncated.mcap"  # the last chunk cut off, declaring 4 KiB (the salvage path)
+    off, _ = official_mcap(p, "zstd")
+    patch_mcap_chunk(p, off, z10, 4096)
+    p.write_bytes(p.read_bytes()[:off + 60 + len(z10) // 2])
+    cases["truncated zstd declaring 4 KiB"] = p
+    p = d / "zstd_zero_bytes.mcap"  # a chunk of zero bytes declaring 10 GiB
+    off, length = official_mcap(p, "zstd")
+    patch_mcap_chunk(p, off, b"", 10 << 30)
+    cases["zstd of zero bytes"] = p
+    p = d / "lz4_100.mcap"  # declares 100 bytes, inflates to 1 GiB
+    off, _ = official_mcap(p, "lz4")
+    patch_mcap_chunk(p, off, zeros_compressed("lz4", 1 << 30), 100)
+    cases["lz4 declaring 100 bytes"] = p
+    return cases
+
+
+@pytest.mark.parametrize("case", ["zstd declaring 10 GiB", "truncated zstd declaring 4 KiB", "zstd of zero bytes",
+                                  "lz4 declaring 100 bytes"])
+def test_an_mcap_bomb_is_dropped_in_bounded_memory(bombs, tmp_path, case):
+    """Before: 10.5 GB, 12.4 GB, over 14 GB (killed) and 4.5 GB of peak memory."""
+    rc, err, peak = run_bounded(["info", bombs[case]], tmp_path)
+    assert peak < PEAK_LIMIT_MB, (case, peak)
+    assert rc in (0, 2) and "Traceback" not in err, err
+    assert "no navigation data" in err or "dropped" in err, err
+
+
+def official_bag(path: Path) -> None:
+    """A ROS 1 bag from rosbags' Writer with bz2 chunks of random Float64 values."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Float64 = ts.types["std_msgs/msg/Float64"]
+    rng = np.random.default_rng(1)
+    w = Writer(path)
+    w.set_compression(Writer.CompressionFormat.BZ2)
+    with w:
+        conn = w.add_connection("/mvector/nav/port", "std_msgs/msg/Float64", typestore=ts)
+        for k in range(4000):
+            w.write(conn, 10**9 + k * 10**8, ts.serialize_ros1(Float64(data=float(rng.normal())), "std_msgs/msg/Float64"))
+
+
+def bag_records(buf: bytes):
+    """(offset, header fields, data offset, data length) of each top-level record."""
+    p = len(b"#ROSBAG V2.0\n")
+    while p + 4 <= len(buf):
+        hlen = struct.unpack_from("<I", buf, p)[0]
+        fields, q = {}, p + 4
+        while q < p + 4 + hlen:
+            n = struct.unpack_from("<I", buf, q)[0]
+            k, _, v = buf[q + 4:q + 4 + n].partition(b"=")
+            fields[k] = (q + 4 + len(k) + 1, v)
+            q += 4 + n
+        dlen = struct.unpack_from("<I", buf, q)[0]
+        yield p, fields, q + 4, dlen
+        p = q + 4 + dlen
+
+
+def test_a_ros1_bz2_bomb_is_dropped_in_bounded_memory(tmp_path):
+    """A bz2 chunk declaring 1000 bytes that inflates to 1 GiB. Before: 8.2 GB."""
+    path = tmp_path / "bomb.bag"
+    official_bag(path)
+    buf = bytearray(path.read_bytes())
+    chunk = next(r for r in bag_records(bytes(buf)) if r[1][b"op"][1] == b"\x05")
+    _, fields, d0, dlen = chunk
+    bomb = zeros_compressed("bz2", 1 << 30)
+    assert len(bomb) <= dlen
+    buf[d0:d0 + dlen] = bomb + bytes(dlen - len(bomb))  # the index stays valid: rosbags' own path is tried first
+    struct.pack_into("<I", buf, fields[b"size"][0], 1000)
+    path.write_bytes(bytes(buf))
+    rc, err, peak = run_bounded(["info", path], tmp_path)
+    assert peak < PEAK_LIMIT_MB, peak
+    assert rc in (0, 2) and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("what", ["data length 4 GiB", "index_pos past EOF"])
+def test_ros1_lengths_beyond_the_file_are_bounded(tmp_path, what):
+    path = tmp_path / "lie.bag"
+    official_bag(path)
+    buf = bytearray(path.read_bytes())
+    recs = list(bag_records(bytes(buf)))
+    if what == "index_pos past EOF":
+        struct.pack_into("<Q", buf, recs[0][1][b"index_pos"][0], len(buf) + (1 << 40))
+    else:
+        _, _, d0, _ = recs[1]
+        struct.pack_into("<I", buf, d0 - 4, 0xFFFFFFFF)
+    path.write_bytes(bytes(buf))
+    rc, err, peak = run_bounded(["info", path], tmp_path)
+    assert peak < PEAK_LIMIT_MB, peak
+    assert rc in (0, 2) and "Traceback" not in err, err
+
+
+# --- pathological CSV shapes and sparse files: refused after a bounded read ---------------
+
+def _sparse(path: Path) -> None:
+    """A 2 GiB file of holes: zeros that take no disk."""
+    with open(path, "wb") as f:
+        f.truncate(2 << 30)
+
+
+@pytest.mark.parametrize("name,make,words", [
+    ("wide.csv", lambda p: p.write_text(",".join(f"c{i}" for i in range(1_000_000)) + "\n"), "header line"),
+    ("many.csv", lambda p: p.write_text(",".join(f"c{i}" for i in range(5000)) + "\n1\n"), "5,000 columns"),
+    ("line.csv", lambda p: p.write_bytes(b"t,x\n" + b"1" * (2 << 20) + b"\n"), "a line is longer"),
+    ("sparse.csv", lambda p: _sparse(p), "NUL"),
+    ("sparse.bag", lambda p: _sparse(p), "bad magic"),
+])
+def test_pathological_files_are_refused_quickly(tmp_path, name, make, words):
+    path = tmp_path / name
+    make(path)
+    rc, err, peak = run_bounded(["info", path], tmp_path, timeout=60)
+    assert rc == 2 and words in err and "Traceback" not in err, err
+    assert peak < 300, peak  # before: 1.4 GB (1 M columns), 7.3 GB (1 GiB line), 14 GB and 6.4 GB (sparse)

@@ -93,7 +93,51 @@ def match_columns(columns: list[str], overrides: dict[str, str], label: str) -> 
     return found, units
 
 
+MAX_HEADER_BYTES = 65536
+MAX_COLUMNS = 1000
+MAX_LINE_BYTES = 1 << 20
+
+
+def _check_shape(path: Path, label: str) -> None:
+    """Caps on what a log's CSV can honestly be, checked with bounded reads before pandas
+    sees the file: a 12 MB header of a million columns took 99 s and 1.4 GB, one 1 GiB line
+    7.3 GB, a sparse file of zeros 14 GB."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(MAX_HEADER_BYTES)
+            if b"\x00" in head:
+                raise BadInputError(f"{label}: holds NUL bytes: a binary file, not a CSV")
+            nl = head.find(b"\n")
+            if nl < 0 and len(head) == MAX_HEADER_BYTES:
+                raise BadInputError(f"{label}: the header line is longer than {MAX_HEADER_BYTES // 1024} KiB: not a "
+                                    "log's CSV")
+            header = head[:nl if nl >= 0 else len(head)]
+            n_cols = max(header.count(sep) for sep in (b",", b";", b"\t")) + 1
+            if n_cols > MAX_COLUMNS:
+                raise BadInputError(f"{label}: the header has {n_cols:,} columns, more than a log's {MAX_COLUMNS:,}")
+            # the longest line, in one bounded pass over the file
+            f.seek(0)
+            carry = 0  # bytes of the line still open at the end of the last block
+            while True:
+                block = f.read(1 << 24)
+                if not block:
+                    break
+                idx = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
+                if idx.size:
+                    longest = carry + int(idx[0])
+                    if idx.size > 1:
+                        longest = max(longest, int(np.diff(idx).max()) - 1)
+                    carry = len(block) - int(idx[-1]) - 1
+                else:
+                    longest = carry = carry + len(block)
+                if max(longest, carry) > MAX_LINE_BYTES:
+                    raise BadInputError(f"{label}: a line is longer than {MAX_LINE_BYTES // 1024} KiB: not a log's CSV")
+    except OSError as exc:
+        raise BadInputError(f"{label}: cannot read ({exc.strerror})") from None
+
+
 def _read_frame(path: Path, label: str) -> pd.DataFrame:
+    _check_shape(path, label)
     try:
         with open(path, "r", newline="", errors="replace") as f:
             head = f.read(65536)

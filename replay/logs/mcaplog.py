@@ -242,27 +242,14 @@ def scan(buf, size: int, label: str) -> Scan:
 
 def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
     """The chunk's record bytes, CRC-validated; None (and counted) when corrupt."""
-    import lz4.frame
-    import zstandard
+    from .inflate import inflate
 
     raw = memoryview(buf)[ref.data_off:ref.data_off + ref.data_len]  # no copy of uncompressed chunks
     try:
-        if ref.truncated:
-            if ref.compression == "zstd":
-                data = zstandard.ZstdDecompressor().decompressobj().decompress(bytes(raw))
-            elif ref.compression == "lz4":
-                data = lz4.frame.LZ4FrameDecompressor().decompress(bytes(raw))
-            else:
-                data = bytes(raw)
+        if ref.truncated:  # salvage: as much as decodes, bounded by the compressed size
+            data = inflate(ref.compression, raw, ref.uncompressed_size, partial=True)
             return np.frombuffer(data, dtype=np.uint8)
-        if ref.compression == "zstd":
-            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=ref.uncompressed_size)
-        elif ref.compression == "lz4":
-            data = lz4.frame.decompress(raw)
-        else:
-            data = raw
-        if len(data) != ref.uncompressed_size:
-            raise ValueError(f"chunk holds {len(data)} bytes, its header says {ref.uncompressed_size}")
+        data = inflate(ref.compression, raw, ref.uncompressed_size)
         if ref.crc and zlib.crc32(data) != ref.crc:
             raise ValueError("CRC mismatch")
     except Exception as exc:  # zstd/lz4 errors, CRC mismatch: the chunk is lost, the rest is not

@@ -19,6 +19,7 @@ from ..errors import BadInputError
 from .adapters import ADAPTERS, Float64Adapter
 from .base import Overrides, TopicInfo, assemble, plan_roles
 from .mcaplog import heading_units_by_source, vehicle_from_topics
+from .inflate import inflate
 from .table import Recovery
 
 
@@ -40,15 +41,13 @@ class _FileData:
 
 def _scan_bag(path: Path, rec: Recovery) -> _FileData:
     """Linear scan of a bag v2.0: chunks, connections and message records in file order."""
-    from rosbags.rosbag1.reader import Header, ReaderError, decompressors
+    from rosbags.rosbag1.reader import Header, ReaderError
     from rosbags.typesys.msg import normalize_msgtype
 
     fd = _FileData()
     size = path.stat().st_size
     with open(path, "rb") as f:
-        magic = f.readline()
-        if not magic.startswith(b"#ROSBAG V2.0"):
-            raise BadInputError(f"{path}: not a ROS 1 bag v2.0 (bad magic)")
+        _check_magic(path, f)
 
         def records(src, end):
             while src.tell() < end:
@@ -61,9 +60,9 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                 data = src.read(n)
                 if len(data) < n:
                     if header.get_uint8("op") == 5:  # the chunk being written when power went
-                        yield header, data, True
+                        yield header, data, True, start
                     raise EOFError(f"byte {start}: record data cut off")
-                yield header, data, False
+                yield header, data, False, start
 
         def handle(header, data):
             op = header.get_uint8("op")
@@ -85,20 +84,28 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                 rec.messages += 1
 
         try:
-            for header, data, partial in records(f, size):
+            for header, data, partial, start in records(f, size):
                 op = header.get_uint8("op")
                 if op == 5:  # chunk: its records, decompressed
                     comp = header.get_string("compression")
                     try:
-                        inner = _partial_decompress(comp, data) if partial else decompressors[comp](data)
+                        declared = header.get_uint32("size")
+                    except ReaderError:
+                        declared = None
+                    try:
+                        inner = bytes(inflate(comp, data, declared, partial=partial))
                     except Exception as exc:
                         rec.dropped_chunks += 1
-                        rec.details.append(f"{path.name}: dropped a chunk: {type(exc).__name__}")
+                        rec.damaged = True
+                        rec.details.append(f"{path.name}: dropped a chunk at byte {start}: "
+                                           f"{type(exc).__name__}: {exc}")
+                        if partial:
+                            break
                         continue
                     src = io.BytesIO(inner)
                     before = rec.messages
                     try:
-                        for h2, d2, _ in records(src, len(inner)):
+                        for h2, d2, _, _ in records(src, len(inner)):
                             handle(h2, d2)
                     except EOFError as exc:
                         if not partial:
@@ -114,26 +121,25 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
     return fd
 
 
-def _partial_decompress(compression: str, data: bytes) -> bytes:
-    """As much of a cut-off chunk as its compression lets us recover."""
-    if compression == "none":
-        return data
-    if compression == "bz2":
-        import bz2
+MAGIC = b"#ROSBAG V2.0\n"
 
-        return bz2.BZ2Decompressor().decompress(data)
-    if compression == "lz4":
-        import lz4.frame
 
-        return lz4.frame.LZ4FrameDecompressor().decompress(data)
-    raise ValueError(f"compression {compression!r}")
+def _check_magic(path: Path, f) -> None:
+    """A bounded look at the magic (a readline on a sparse or binary file reads gigabytes)."""
+    if f.read(len(MAGIC)) != MAGIC:
+        raise BadInputError(f"{path}: not a ROS 1 bag v2.0 (bad magic)")
 
 
 def _indexed_bag(path: Path, rec: Recovery) -> _FileData:
     from rosbags.rosbag1 import Reader
 
     fd = _FileData()
+    with open(path, "rb") as f:
+        _check_magic(path, f)
     with Reader(path) as reader:
+        # rosbags inflates a chunk in one call, unbounded: a bz2 chunk of a few kilobytes
+        # took 8 GB. Its chunks get our bounded decompression instead.
+        reader.chunks = {pos: ch._replace(decompressor=_bounded(ch.decompressor)) for pos, ch in reader.chunks.items()}
         for c in reader.connections:
             fd.conns[c.id] = _Conn(c.topic, c.msgtype, c.msgdef.data)
         wanted = [c for c in reader.connections if c.msgtype in ADAPTERS]
@@ -145,6 +151,13 @@ def _indexed_bag(path: Path, rec: Recovery) -> _FileData:
             fd.last[conn.topic] = t
         rec.messages += sum(c.msgcount for c in reader.connections)
     return fd
+
+
+def _bounded(decompressor):
+    from rosbags.rosbag1.reader import decompressors
+
+    comp = next((k for k, v in decompressors.items() if v is decompressor), "none")
+    return lambda data: bytes(inflate(comp, data))
 
 
 def bag_paths(paths: list[Path]) -> list[Path]:
@@ -160,7 +173,6 @@ def bag_paths(paths: list[Path]) -> list[Path]:
 
 
 def read_ros1(paths: list[Path], overrides: Overrides):
-    from rosbags.rosbag1 import ReaderError
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     paths = bag_paths(paths)
@@ -169,9 +181,11 @@ def read_ros1(paths: list[Path], overrides: Overrides):
     for p in paths:
         try:
             files.append(_indexed_bag(p, rec))
-        except ReaderError as exc:
+        except BadInputError:
+            raise
+        except Exception as exc:  # a damaged index or chunk, whatever rosbags or a codec raises
             rec.damaged = True
-            rec.details.append(f"{p.name}: {exc}; read by a linear scan instead")
+            rec.details.append(f"{p.name}: {type(exc).__name__}: {exc}; read by a linear scan instead")
             files.append(_scan_bag(p, rec))
     topics: dict[str, TopicInfo] = {}
     types: dict[str, str] = {}
