@@ -5,6 +5,7 @@ Every AuvReplayError becomes one line on stderr and its exit code; see DESIGN.md
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -642,12 +643,22 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
         for w in res.warnings:
             log.warning("%s", w)
     progress(f"rendering to {rrd_path}")
-    from .render import close_recording, open_recording, render
+    import os
+
+    if not ctx.obj.get("verbose"):
+        # the SDK's own log lines (raw, coloured) would repeat what our one-line errors say
+        os.environ.setdefault("RUST_LOG", "off")
+    from .render import close_recording, open_recording, render, verify_rrd
 
     with atomic_path(rrd_path) as tmp:
-        rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res)
-        render(res, rec)
-        rec.flush()
+        try:
+            rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res)
+            render(res, rec)
+            close_recording(rec)  # the footer is written here: the file is whole only now
+        except RuntimeError as exc:  # the SDK's file writer failed (a full disk, an I/O error)
+            verify_rrd(tmp, rrd_path, f"the SDK's file writer stopped: {exc}")
+            raise
+        verify_rrd(tmp, rrd_path)
     progress("done")
     if serve:
         click.echo("auv-replay: serving the web viewer on http://localhost:9090 (Ctrl-C to stop)", err=True)
@@ -656,7 +667,6 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
-    close_recording(rec)
     if as_json:
         out = res.to_json()
         out["rrd"] = str(rrd_path)
@@ -740,9 +750,31 @@ def _check_url(url: str) -> None:
         raise BadInputError(f"--connect {url!r}: expected a viewer's URL like rerun+http://127.0.0.1:9876/proxy")
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised where the process is, so that it unwinds as Ctrl-C does."""
+
+
+def _ranges_in_help() -> None:
+    """Every bounded option states its range in --help."""
+    for cmd in cli.commands.values():
+        for prm in cmd.params:
+            if isinstance(prm.type, Num) and prm.help:
+                prm.help = f"{prm.help} Range: {prm.type.describe()}."
+
+
+_ranges_in_help()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the click group and map errors to exit codes."""
     verbose = any(a in ("-v", "--verbose") or (a.startswith("-v") and set(a[1:]) == {"v"}) for a in (argv or sys.argv[1:]))
+    import signal
+
+    def on_term(signum, frame):  # unwinds like Ctrl-C: temporary outputs are removed on the way out
+        raise Terminated()
+
+    with contextlib.suppress(ValueError):  # not the main thread (an embedding caller): leave it
+        signal.signal(signal.SIGTERM, on_term)
     try:
         cli.main(args=argv, prog_name="auv-replay", standalone_mode=False)
     except click.exceptions.Exit as exc:
@@ -764,6 +796,9 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         click.echo("auv-replay: interrupted", err=True)
         sys.exit(130)
+    except Terminated:
+        click.echo("auv-replay: terminated", err=True)
+        sys.exit(143)
     except BrokenPipeError:
         sys.exit(1)
     except Exception as exc:  # an internal error: one line, traceback with -v

@@ -1,7 +1,13 @@
-"""Atomic file output: write to a temporary file beside the target and rename on success."""
+"""Atomic file output: write to a temporary file beside the target and rename on success.
+
+An output is complete or absent: the temporary file is .NAME.PID.XXXX.part in the target's
+folder, removed on any failure, and removed by the next run of the same output if the
+process was killed."""
 from __future__ import annotations
 
 import contextlib
+import errno
+import glob
 import os
 import tempfile
 from pathlib import Path
@@ -35,14 +41,44 @@ def check_output(output: str | Path, allowed: tuple[str, ...], option: str = "-o
         raise BadInputError(f"{option} {path}: unknown output format {suffix or '(none)'}; use {' or '.join(allowed)}")
     if not path.parent.exists():
         raise BadInputError(f"{option} {path}: folder {path.parent} does not exist")
+    # a real probe, before any work: as root, os.access says yes to a read-only mount
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".auv-replay-probe.", dir=path.parent if str(path.parent) else ".")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise BadInputError(f"{option} {path}: cannot write in folder {path.parent} ({exc.strerror})") from None
     return path, suffix
+
+
+NO_SPACE = {errno.ENOSPC, errno.EDQUOT}
+
+
+def _stale_parts(path: Path) -> None:
+    """Remove the temporary files a killed earlier run of the same output left: they are
+    named .NAME.PID.XXXX.part, and their process is gone."""
+    for part in path.parent.glob(f".{glob.escape(path.name)}.*.part"):
+        pid = part.name[len(path.name) + 2:].split(".", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            with contextlib.suppress(OSError):
+                part.unlink()
+        except PermissionError:  # alive, another user's
+            pass
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path):
     """Yield a temporary path in the target's folder; rename it onto `path` only on success."""
+    from .errors import BadInputError
+
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent if str(path.parent) else ".")
+    _stale_parts(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".part",
+                               dir=path.parent if str(path.parent) else ".")
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
@@ -50,6 +86,13 @@ def atomic_path(path: str | Path):
     try:
         yield Path(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        if exc.errno in NO_SPACE:
+            raise BadInputError(f"{path}: no space left on the device while writing it; nothing was written "
+                                "(free some space or write elsewhere)") from None
+        raise
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)

@@ -150,3 +150,42 @@ def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | Non
 def close_recording(rec) -> None:
     rec.flush()
     rec.disconnect()
+
+
+def verify_rrd(tmp, final, problem: str | None = None) -> None:
+    """The closed recording at `tmp` is whole, or BadInputError (with `problem`, a failure
+    already seen). The SDK writes on a thread of its own and only logs a failure, so a full
+    disk once left a file without its footer under the final name; the bundled
+    `rerun rrd verify` checks it before the file takes that name."""
+    import shutil
+    from pathlib import Path
+
+    from .errors import BadInputError
+
+    problem = problem or _rrd_problem(Path(tmp))
+    if problem:
+        why = "; no space left on the device" if shutil.disk_usage(Path(final).parent).free < 1 << 20 else ""
+        raise BadInputError(f"--rrd {final}: the recording is incomplete ({problem}){why}; nothing was written")
+
+
+def _rrd_problem(path) -> str | None:
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if path.stat().st_size == 0:
+        return "it is empty"
+    exe = Path(sys.executable).parent / "rerun"
+    cmd = str(exe) if exe.exists() else shutil.which("rerun")
+    if not cmd:
+        return None  # no checker installed: the file stands as the SDK wrote it
+    try:
+        res = subprocess.run([cmd, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120,
+                             stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if res.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in res.stderr.splitlines() if ln.strip() and "Verification failed" not in ln]
+    return (lines[-1] if lines else "it does not verify").replace(str(path), "").strip(' :"')

@@ -268,3 +268,78 @@ def test_pathological_files_are_refused_quickly(tmp_path, name, make, words):
     rc, err, peak = run_bounded(["info", path], tmp_path, timeout=60)
     assert rc == 2 and words in err and "Traceback" not in err, err
     assert peak < 300, peak  # before: 1.4 GB (1 M columns), 7.3 GB (1 GiB line), 14 GB and 6.4 GB (sparse)
+
+
+# --- an output is complete, or absent -----------------------------------------------------
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    """A 2 MiB tmpfs: a full disk. Root can mount one here; elsewhere the test is skipped."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({res.stderr.strip() or 'not root'})")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(small_tmpfs, tmp_path):
+    """Before: exit 0, 'wrote …', and a file rerun could not read ('Missing RRD footer')."""
+    res = cli("replay", SAMPLES / "incident.mcap", "--rrd", small_tmpfs / "x.rrd", cwd=tmp_path, timeout=300)
+    assert res.returncode == 2, res.stderr
+    assert "no space left" in res.stderr and "x.rrd" in res.stderr and "Traceback" not in res.stderr
+    assert [ln for ln in res.stderr.splitlines() if not ln.startswith("auv-replay: [")] == \
+        [ln for ln in res.stderr.splitlines() if ln.startswith("auv-replay: error")]
+    assert list(small_tmpfs.iterdir()) == []
+
+
+def test_a_read_only_folder_is_refused_before_the_work(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)], capture_output=True)
+    if res.returncode != 0:
+        ro.chmod(0o500)
+        if os.geteuid() == 0:
+            pytest.skip("root ignores folder permissions and no read-only mount can be made here")
+    try:
+        r = cli("replay", SAMPLES / "incident.mcap", "--rrd", ro / "x.rrd", cwd=tmp_path, timeout=60)
+        assert r.returncode == 2 and "cannot write in folder" in r.stderr, r.stderr
+        assert "ingesting" not in r.stderr  # refused before any work (before: 25.6 s, then exit 1)
+    finally:
+        subprocess.run(["umount", str(ro)], check=False, capture_output=True)
+
+
+def test_the_recording_is_whole_under_its_final_name(tmp_path):
+    rrd = tmp_path / "r.rrd"
+    res = cli("replay", SAMPLES / "incident.mcap", "--rrd", rrd, cwd=tmp_path, timeout=300)
+    assert res.returncode == 0, res.stderr
+    verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+                            capture_output=True, text=True, timeout=120)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_sigterm_exits_143_and_leaves_no_temporary_file(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "replay.cli", "replay", str(SAMPLES / "incident.mcap"), "--rrd",
+                          str(tmp_path / "r.rrd")], cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    # wait until it is at work (its first progress line), then terminate it
+    first = p.stderr.readline()
+    assert "ingesting" in first, first
+    p.terminate()
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, err
+    assert "terminated" in err and "Traceback" not in err
+    assert [q.name for q in tmp_path.iterdir()] == []
+
+
+def test_a_killed_runs_temporary_file_is_removed_by_the_next_run(tmp_path):
+    shutil.copy(SAMPLES / "trial.csv", tmp_path / "trial.csv")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".t.parquet.{dead.pid}.abcd1234.part"  # as a SIGKILL leaves it
+    alive = tmp_path / f".t.parquet.{os.getpid()}.efgh5678.part"  # another run, still writing
+    stale.write_bytes(b"half")
+    alive.write_bytes(b"half")
+    res = cli("ingest", "trial.csv", "-o", "t.parquet", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert not stale.exists() and alive.exists() and (tmp_path / "t.parquet").exists()
