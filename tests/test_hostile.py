@@ -343,3 +343,33 @@ def test_a_killed_runs_temporary_file_is_removed_by_the_next_run(tmp_path):
     res = cli("ingest", "trial.csv", "-o", "t.parquet", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert not stale.exists() and alive.exists() and (tmp_path / "t.parquet").exists()
+
+
+def test_the_canonical_tables_peak_is_under_300_bytes_a_row_plus_a_chunk(tmp_path):
+    """Measured with tracemalloc (the allocations of the ingest, not the interpreter's
+    baseline or the mapped file). Before: a 115 MB zstd MCAP needed 2.1 GB for 1.3 M rows
+    (every chunk kept inflated, every Float64 and NavSatFix a Python object)."""
+    import tracemalloc
+
+    from mcap.reader import make_reader
+
+    from replay.logs import open_log
+    from replay.logs.writer import write_mission_mcap
+    from sim import MEDUSA, DirectionLaw, simulate
+    from sim.sensors import SensorConfig, sense
+
+    tr = simulate(MEDUSA, DirectionLaw(45, 15), duration=8000.0, output_rate=20.0)
+    path = tmp_path / "long.mcap"
+    write_mission_mcap(path, sense(tr, SensorConfig(), seed=5), 1_780_308_000_000_000_000, "medusa", (38.7, -9.2),
+                       {"origin": [38.7, -9.2]}, 0.5)
+    del tr
+    with open(path, "rb") as f:
+        largest = max(ci.uncompressed_size for ci in make_reader(f).get_summary().chunk_indexes)
+    tracemalloc.start()
+    try:
+        df = open_log(path).table
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert len(df) > 75_000
+    assert peak < 300 * len(df) + largest, (peak / len(df), largest)

@@ -449,15 +449,15 @@ def test_a_camera_topic_is_never_decoded(tmp_path, monkeypatch):
                           "covariance": [0.0] * 36}}, log_time=t_ns)
         w.finish()
     decoded = []
-    real = mcaplog.McapLog._decode_channel
+    real = mcaplog.McapLog._decode_piece
 
-    def spy(self, ch, parts, role):
+    def spy(self, ch, *args):
         decoded.append(ch.topic)
-        return real(self, ch, parts, role)
+        return real(self, ch, *args)
 
-    monkeypatch.setattr(mcaplog.McapLog, "_decode_channel", spy)
+    monkeypatch.setattr(mcaplog.McapLog, "_decode_piece", spy)
     res = open_log(path)
-    assert decoded == ["/v/odom"]
+    assert decoded and set(decoded) == {"/v/odom"}
     assert np.allclose(res.table.x, np.arange(30))
     cam = [t for t in res.topics if t.name == "/camera/image"][0]
     assert cam.count == 30 and cam.roles == []
@@ -501,3 +501,56 @@ def test_one_tick_pulses_of_a_chattering_law_survive_the_merge():
     assert np.count_nonzero(table) == np.count_nonzero(logged)  # every pulse is still there
     # and each at its logged time
     assert np.allclose(df.t.to_numpy()[1:][table], (t_cmd[1:][logged] - t_pos[0]) / ns)
+
+
+@pytest.mark.parametrize("frame", ["gps", "a_much_longer_gnss_frame_id", ""])
+def test_fast_navsatfix_and_float64_match_the_generic_decoder(tmp_path, frame):
+    """NavSatFix (three frame_id lengths: three layouts) and Float64 written by mcap_ros2's
+    own encoder, read through the fast paths and through the generic decoder (the fast
+    path switched off): the same samples, field by field."""
+    from replay.logs.mcaplog import McapLog
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "gps.mcap"
+    lat = 38.69 + rng.normal(0, 1e-4, 200)
+    lon = -9.22 + rng.normal(0, 1e-4, 200)
+    status = rng.choice([-1, 0, 1, 2], 200)
+    cmd = rng.uniform(-100, 100, 200)
+    with open(path, "wb") as f:
+        w = Ros2Writer(f)
+        fix = w.register_msgdef("sensor_msgs/msg/NavSatFix", definition("sensor_msgs/NavSatFix"))
+        f64 = w.register_msgdef("std_msgs/msg/Float64", definition("std_msgs/Float64"))
+        for i in range(200):
+            t_ns = START_NS + i * 100_000_000
+            w.write_message("/v/gps", fix, {
+                "header": {"stamp": {"sec": t_ns // 10**9, "nanosec": t_ns % 10**9}, "frame_id": frame},
+                "status": {"status": int(status[i]), "service": 1}, "latitude": float(lat[i]),
+                "longitude": float(lon[i]), "altitude": 0.5, "position_covariance": [0.25] * 9,
+                "position_covariance_type": 2}, log_time=t_ns, publish_time=t_ns)
+            w.write_message("/v/thrusters/port", f64, {"data": float(cmd[i])}, log_time=t_ns + 1, publish_time=t_ns)
+        w.finish()
+
+    taken = []
+
+    def read(fast: bool):
+        lg = McapLog(path)
+        orig = lg._fast
+        try:
+            lg._fast = (lambda *a, **k: taken.append(orig(*a, **k)) or taken[-1]) if fast else (lambda *a, **k: None)
+            streams, n = lg.read_topics({"/v/gps": "gps", "/v/thrusters/port": "port"})
+        finally:
+            lg.close()
+        return streams, n
+
+    fast, n_fast = read(True)
+    assert taken and all(st is not None for st in taken), "the fast paths took every message"
+    slow, n_slow = read(False)
+    assert n_fast == n_slow == 400
+    for topic in ("/v/gps", "/v/thrusters/port"):
+        np.testing.assert_array_equal(fast[topic].t_ns, slow[topic].t_ns)
+        assert fast[topic].data.keys() == slow[topic].data.keys()
+        for k in fast[topic].data:
+            np.testing.assert_array_equal(fast[topic].data[k], slow[topic].data[k])
+    # and against what was written (NaN where the fix was STATUS_NO_FIX)
+    np.testing.assert_array_equal(fast["/v/gps"].data["lat"], np.where(status < 0, np.nan, lat))
+    np.testing.assert_array_equal(fast["/v/thrusters/port"].data["a_p"], cmd)

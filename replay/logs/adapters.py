@@ -130,15 +130,19 @@ class NavSatFixAdapter(Adapter):
     kind = "gps"
     provides = ("lat", "lon")
 
-    def from_messages(self, topic, log_ns, msgs):
-        lat = np.array([get(m, "latitude", np.nan) for m in msgs], dtype=float)
-        lon = np.array([get(m, "longitude", np.nan) for m in msgs], dtype=float)
-        status = np.array([get(m, "status.status", 0) for m in msgs], dtype=float)
-        bad = status < 0
+    def from_columns(self, topic: str, t_ns: np.ndarray, c: dict[str, np.ndarray]) -> Stream:
+        bad = c["status"] < 0  # STATUS_NO_FIX
+        lat, lon = c["lat"].copy(), c["lon"].copy()
         lat[bad] = np.nan
         lon[bad] = np.nan
+        return Stream(topic, self.kind, t_ns, {"lat": lat, "lon": lon})
+
+    def from_messages(self, topic, log_ns, msgs):
+        c = {"lat": np.array([get(m, "latitude", np.nan) for m in msgs], dtype=float),
+             "lon": np.array([get(m, "longitude", np.nan) for m in msgs], dtype=float),
+             "status": np.array([get(m, "status.status", 0) for m in msgs], dtype=float)}
         t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
-        return Stream(topic, self.kind, t, {"lat": lat, "lon": lon})
+        return self.from_columns(topic, t, c)
 
 
 class ImuAdapter(Adapter):

@@ -275,9 +275,16 @@ def assemble(
             warnings.append(f"{st.source}: {empty} sample(s) without a value dropped ({col})")
         if t.size:
             cleaned[col] = Stream(st.source, st.kind, t, data)
+    # The decoded streams are consumed: from here on only `cleaned` holds the samples, and
+    # merge lets each go once its column is built (a long log's streams are most of the
+    # ingest's memory).
+    position_source = {k: feeds[k].source for k in ("x", "y") if k in feeds}
+    feeds.clear()
+    streams_by_topic.clear()
+    pos = gps = latlon_st = head = vel = yr = thr = st = None  # noqa: F841 (their samples, let go)
     for k in ("x", "y"):
-        if k in feeds and k not in cleaned:
-            raise BadInputError(f"{label}: the position stream {feeds[k].source} holds no valid sample")
+        if k in position_source and k not in cleaned:
+            raise BadInputError(f"{label}: the position stream {position_source[k]} holds no valid sample")
     for a, b in (("x", "y"), ("lat", "lon"), ("u", "v")):
         if (a in cleaned) != (b in cleaned):
             cleaned.pop(a, None)

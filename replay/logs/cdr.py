@@ -119,17 +119,14 @@ def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[s
     """Decode equal-length Odometry messages at `offsets` in `buf`, gathering only the bytes of
     the fields we use; None if their layouts differ (then the generic decoder takes over)."""
     layout = odometry_layout(buf[offsets[0]:offsets[0] + length])
-    if layout is None:
-        return None
-    head = gather(buf, offsets, 16)
-    if not (np.all(head[:, 0:4] == head[0, 0:4]) and np.all(head[:, 12:16] == head[0, 12:16])):
+    head = _same_head(buf, offsets) if layout is not None else None
+    if head is None:
         return None
 
     def col(off: int, dtype: str = "<f8") -> np.ndarray:
         return gather(buf, offsets + off, np.dtype(dtype).itemsize).view(dtype).ravel()
 
-    out = {"stamp_sec": head[:, 4:8].copy().view("<i4").ravel().astype(np.int64),
-           "stamp_nsec": head[:, 8:12].copy().view("<u4").ravel().astype(np.int64)}
+    out = _stamps(head)
     for i, name in enumerate(ODOM_FIELDS):
         out[name] = col(layout["pose"] + 8 * i)
     for i, name in enumerate(TWIST_FIELDS):
@@ -137,6 +134,63 @@ def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[s
     out["cov_vx"] = col(layout["twist"] + 8 * 6)
     out["cov_wz"] = col(layout["twist"] + 8 * (6 + 35))
     return out
+
+
+def _same_head(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
+    """The first 16 bytes of each message (encapsulation, stamp, frame_id length), or None
+    unless all share the little-endian encapsulation and the frame_id length (one layout)."""
+    head = gather(buf, offsets, 16)
+    if not (np.all(head[:, 0:4] == head[0, 0:4]) and np.all(head[:, 12:16] == head[0, 12:16])):
+        return None
+    if head[0, 0] != 0 or head[0, 1] != 1:
+        return None
+    return head
+
+
+def _stamps(head: np.ndarray) -> dict[str, np.ndarray]:
+    return {"stamp_sec": head[:, 4:8].copy().view("<i4").ravel().astype(np.int64),
+            "stamp_nsec": head[:, 8:12].copy().view("<u4").ravel().astype(np.int64)}
+
+
+def navsatfix_layout(msg: np.ndarray) -> dict[str, int] | None:
+    """Byte offsets in one NavSatFix: header, status (int8 status, uint16 service), then
+    latitude, longitude, altitude, 9 covariances and the covariance type."""
+    if msg.size < 16 or msg[0] != 0 or msg[1] != 1:
+        return None
+    off = 4 + 8
+    flen = _u32(msg, off)
+    off += 4 + flen
+    status = off
+    off += 1
+    off += _pad(off - 4, 2) + 2
+    off += _pad(off - 4, 8)
+    if off + 8 * 12 + 1 != msg.size:
+        return None
+    return {"status": status, "lat": off}
+
+
+def decode_navsatfix(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[str, np.ndarray] | None:
+    """Stamp, status, latitude and longitude of equal-length NavSatFix messages at `offsets`;
+    None if their layouts differ."""
+    layout = navsatfix_layout(buf[offsets[0]:offsets[0] + length])
+    head = _same_head(buf, offsets) if layout is not None else None
+    if head is None:
+        return None
+    out = _stamps(head)
+    out["status"] = gather(buf, offsets + layout["status"], 1).view("<i1").ravel().astype(np.float64)
+    out["lat"] = gather(buf, offsets + layout["lat"], 8).view("<f8").ravel()
+    out["lon"] = gather(buf, offsets + layout["lat"] + 8, 8).view("<f8").ravel()
+    return out
+
+
+def decode_float64(buf: np.ndarray, offsets: np.ndarray, length: int) -> np.ndarray | None:
+    """The values of std_msgs/Float64 messages (4 bytes of encapsulation, then the double)."""
+    if length != 12:
+        return None
+    enc = gather(buf, offsets, 4)
+    if not np.all(enc == np.frombuffer(ENCAPSULATION_LE, np.uint8)):
+        return None
+    return gather(buf, offsets + 4, 8).view("<f8").ravel()
 
 
 @njit(cache=True)

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from . import cdr
-from .adapters import ADAPTERS, Float64Adapter, OdometryAdapter, is_ned_frame, pick_times
+from .adapters import ADAPTERS, Float64Adapter, NavSatFixAdapter, OdometryAdapter, is_ned_frame, pick_times
 from .base import Overrides, TopicInfo, assemble, plan_roles
 from .table import Recovery, Stream
 
@@ -348,11 +348,15 @@ class McapLog:
         return None
 
     def read_topics(self, wanted: dict[str, str]) -> tuple[dict[str, Stream], int]:
-        """Decode the topics in `wanted` (topic -> role hint); returns streams and messages read."""
+        """Decode the topics in `wanted` (topic -> role hint); returns streams and messages read.
+
+        Each chunk is decoded as soon as it is inflated and then let go, so memory holds one
+        chunk's bytes plus the decoded columns, not the whole file inflated."""
         by_topic = {ch.topic: ch for ch in self.scan.channels.values()}
         chans = {by_topic[t].id: t for t in wanted if t in by_topic}
         rec = self.scan.recovery
-        parts: dict[int, list] = {c: [] for c in chans}  # per channel: (log_ns, payload list | block dict)
+        pieces: dict[int, list[Stream]] = {c: [] for c in chans}
+        self._bad: dict[int, int] = {}
         n_read = 0
         for ref in self.scan.chunks:
             if ref.channels is not None and not (ref.channels & set(chans)):
@@ -369,76 +373,117 @@ class McapLog:
                 sel = msg & (ch_arr == ch)
                 if not np.any(sel):
                     continue
-                o = offs[sel] + 22
-                n = lens[sel] - 22
-                parts[ch].append((times[sel], data, o, n))
+                st = self._decode_piece(self.scan.channels[ch], times[sel], data, offs[sel] + 22, lens[sel] - 22,
+                                        wanted[chans[ch]])
+                if st is not None:
+                    pieces[ch].append(st)
                 n_read += int(np.count_nonzero(sel))
+            del data
         for ch, lt, o, n in self.scan.loose:
             if ch in chans:
-                parts[ch].append((np.array([lt], np.int64), np.frombuffer(self.buf, np.uint8, n, o) if n else
-                                  np.zeros(0, np.uint8), np.array([0]), np.array([n])))
+                st = self._decode_piece(self.scan.channels[ch], np.array([lt], np.int64),
+                                        np.frombuffer(self.buf, np.uint8, n, o) if n else np.zeros(0, np.uint8),
+                                        np.array([0]), np.array([n]), wanted[chans[ch]])
+                if st is not None:
+                    pieces[ch].append(st)
                 n_read += 1
         streams = {}
         for ch, topic in chans.items():
-            st = self._decode_channel(self.scan.channels[ch], parts[ch], wanted[topic])
-            if st is not None:
-                streams[topic] = st
+            if self._bad.get(ch):
+                rec.details.append(f"{topic}: {self._bad[ch]} message(s) failed to decode and were dropped")
+            if pieces[ch]:
+                streams[topic] = concat_streams(pieces[ch])
         rec.messages = n_read
         return streams, n_read
 
-    def _decode_channel(self, ch, parts, role_hint: str) -> Stream | None:
+    def _decode_piece(self, ch, times, data, offs, lens, role_hint: str) -> Stream | None:
+        """One chunk's messages of one channel: by a fixed-layout fast path where the type
+        has one and the bytes fit it, else by the generic decoder."""
         schema = self.scan.schemas.get(ch.schema_id)
-        name = schema.name if schema else ""
-        adapter = ADAPTERS.get(name)
-        if adapter is None or not parts:
+        adapter = ADAPTERS.get(schema.name if schema else "")
+        if adapter is None or times.size == 0:
             return None
-        if isinstance(adapter, OdometryAdapter) and ch.message_encoding == "cdr":
-            st = self._fast_odometry(ch.topic, parts, adapter)
+        side = "a_s" if role_hint == "starboard" else "a_p"
+        parts: list[Stream] = []
+        rest = np.ones(times.size, bool)
+        if ch.message_encoding == "cdr" and data.size:
+            for length in np.unique(lens):
+                sel = lens == length
+                st = self._fast(ch.topic, adapter, data, offs[sel], int(length), times[sel], side)
+                if st is not None:
+                    parts.append(st)
+                    rest &= ~sel
+        if rest.any():
+            st = self._generic(ch, adapter, times[rest], data, offs[rest], lens[rest], side)
             if st is not None:
-                return st
+                parts.append(st)
+        if not parts:
+            return None
+        return concat_streams(parts) if len(parts) > 1 else parts[0]
+
+    def _fast(self, topic, adapter, data, offs, length, log_ns, side) -> Stream | None:
+        if isinstance(adapter, OdometryAdapter):
+            dec = cdr.decode_odometry(data, offs, length)
+            if dec is None:
+                return None
+            first = data[offs[0]:offs[0] + length]
+            lay = cdr.odometry_layout(first)
+            frame = bytes(first[16:16 + max(lay["frame_len"] - 1, 0)]).decode(errors="replace")
+            t, _ = pick_times(dec["stamp_sec"] * 1_000_000_000 + dec["stamp_nsec"], log_ns)
+            return adapter.from_columns(topic, t, dec, is_ned_frame(frame))
+        if isinstance(adapter, NavSatFixAdapter):
+            dec = cdr.decode_navsatfix(data, offs, length)
+            if dec is None:
+                return None
+            t, _ = pick_times(dec["stamp_sec"] * 1_000_000_000 + dec["stamp_nsec"], log_ns)
+            return adapter.from_columns(topic, t, dec)
+        if isinstance(adapter, Float64Adapter):
+            v = cdr.decode_float64(data, offs, length)
+            return None if v is None else Stream(topic, adapter.kind, log_ns, {side: v})
+        return None
+
+    def _generic(self, ch, adapter, times, data, offs, lens, side) -> Stream | None:
         decode = self._decoder(ch)
         if decode is None:
             return None
         log_ns, msgs = [], []
         bad = 0
-        for times, data, offs, lens in parts:
-            for t, o, n in zip(times, offs, lens):
-                try:
-                    msgs.append(decode(data[o:o + n].tobytes()))
-                    log_ns.append(t)
-                except Exception:
-                    bad += 1
+        for t, o, n in zip(times, offs, lens):
+            try:
+                msgs.append(decode(data[o:o + n].tobytes()))
+                log_ns.append(t)
+            except Exception:
+                bad += 1
         if bad:
-            self.scan.recovery.details.append(f"{ch.topic}: {bad} message(s) failed to decode and were dropped")
+            self._bad[ch.id] = self._bad.get(ch.id, 0) + bad
         if not msgs:
             return None
         log_arr = np.asarray(log_ns, dtype=np.int64)
         if isinstance(adapter, Float64Adapter):
-            return adapter.from_messages(ch.topic, log_arr, msgs, side="a_s" if role_hint == "starboard" else "a_p")
+            return adapter.from_messages(ch.topic, log_arr, msgs, side=side)
         return adapter.from_messages(ch.topic, log_arr, msgs)
 
-    def _fast_odometry(self, topic, parts, adapter: OdometryAdapter) -> Stream | None:
-        cols: dict[str, list] = {}
-        log_all = []
-        ned = None
-        for times, data, offs, lens in parts:
-            for length in np.unique(lens):
-                sel = lens == length
-                dec = cdr.decode_odometry(data, offs[sel], int(length))
-                if dec is None:
-                    return None
-                if ned is None:
-                    first = data[offs[sel][0]:offs[sel][0] + int(length)]
-                    lay = cdr.odometry_layout(first)
-                    frame = bytes(first[16:16 + max(lay["frame_len"] - 1, 0)]).decode(errors="replace")
-                    ned = is_ned_frame(frame)
-                for k, v in dec.items():
-                    cols.setdefault(k, []).append(v)
-                log_all.append(times[sel])
-        c = {k: np.concatenate(v) for k, v in cols.items()}
-        log_ns = np.concatenate(log_all)
-        t, _ = pick_times(c["stamp_sec"] * 1_000_000_000 + c["stamp_nsec"], log_ns)
-        return adapter.from_columns(topic, t, c, bool(ned))
+
+def concat_streams(parts: list[Stream]) -> Stream:
+    """One stream from pieces of the same topic, in order (the columns they all carry). The
+    pieces are consumed column by column, so memory holds the result and one column more,
+    not the stream twice."""
+    if len(parts) == 1:
+        return parts[0]
+    keys = [k for k in parts[0].data if all(k in p.data for p in parts)]
+    t_ns = np.concatenate([p.t_ns for p in parts])
+    for p in parts:
+        p.t_ns = None
+    data = {}
+    for k in keys:
+        data[k] = np.concatenate([p.data[k] for p in parts])
+        for p in parts:
+            del p.data[k]
+    st = Stream(parts[0].source, parts[0].kind, t_ns, data)
+    zone = next((getattr(p, "utm_zone", None) for p in parts if getattr(p, "utm_zone", None)), None)
+    if zone is not None or any(hasattr(p, "utm_zone") for p in parts):
+        st.utm_zone = zone  # type: ignore[attr-defined]
+    return st
 
 
 def heading_units_by_source(topics: list[TopicInfo]) -> dict[str, str]:

@@ -166,7 +166,15 @@ def find_time_reset(t_ns: np.ndarray) -> tuple[int, float] | None:
 def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray], int, int]:
     """Sort by time, drop duplicates and rows whose values are all NaN.
 
-    Returns (t, data, n_reordered_or_duplicate, n_empty)."""
+    Returns (t, data, n_reordered_or_duplicate, n_empty). A stream already in order, with
+    a value in every row, is returned as it is (no copies: a long log's streams are most of
+    the ingest's memory)."""
+    if t_ns.size and bool(np.all(t_ns[1:] > t_ns[:-1])):
+        finite = np.zeros(t_ns.size, bool)
+        for v in data.values():
+            finite |= np.isfinite(v)
+        if not data or finite.all():
+            return t_ns, data, 0, 0
     order = np.argsort(t_ns, kind="stable")
     unsorted = int(np.count_nonzero(np.diff(t_ns) < 0))
     t_ns = t_ns[order]
@@ -261,8 +269,9 @@ def rate_hz(t_ns: np.ndarray) -> float:
 def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> tuple[pd.DataFrame, int]:
     """Merge per-quantity streams (keys: column names) onto one timeline.
 
-    `streams` maps each canonical column to the stream that feeds it. Returns the table with
-    t in seconds from its start and the start time in ns.
+    `streams` maps each canonical column to the stream that feeds it; it is emptied as the
+    columns are built. Returns the table with t in seconds from its start and the start time
+    in ns.
     """
     pos_key = "x" if "x" in streams else ("lat" if "lat" in streams else None)
     if pos_key is None and "psi" not in streams:
@@ -276,7 +285,8 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
     t_base = _with_switch_instants(t_base, streams)
     max_gap_ns = max_gap_s * 1e9
     cols: dict[str, np.ndarray] = {}
-    for name, st in streams.items():
+    for name in list(streams):
+        st = streams.pop(name)  # consumed: each stream goes once its column is built
         v = st.data[name]
         if name == "psi":
             ok = np.isfinite(v)
