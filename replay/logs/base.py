@@ -264,8 +264,13 @@ def assemble(
         if st is not None:
             feed(col, st, st.data.get(col, next(iter(st.data.values()))), role)
     if "x" not in feeds and "psi" not in feeds:
-        raise BadInputError(f"{label}: no navigation data (position or heading) found; {seen or 'nothing readable'}; "
-                            "map one with --topic position=TOPIC")
+        damage = ""
+        if recovery is not None and recovery.damaged:  # say where and why reading stopped
+            damage = f"; the log is damaged: {recovery.summary(None)}"
+            if recovery.details:
+                damage += f" ({recovery.details[0]})"
+        raise BadInputError(f"{label}: no navigation data (position or heading) found; {seen or 'nothing readable'}"
+                            f"{damage}; map one with --topic position=TOPIC")
     cleaned: dict[str, Stream] = {}
     for col, st in feeds.items():
         t, data, reordered, empty = clean_times(st.t_ns, st.data)
