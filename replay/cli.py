@@ -127,10 +127,18 @@ def load_model(spec: str, option: str = "--model"):
     return params, current
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A Python warning (numpy's RuntimeWarnings included) as one of the tool's own warning
+    lines, where it came from in brackets, not a raw two-line report."""
+    log.warning("%s: %s (%s:%d)", category.__name__, message, Path(filename).name, lineno)
+
+
 def _set_verbosity(ctx: click.Context, verbose: int, quiet: bool) -> None:
     level = logging.ERROR if quiet else (logging.DEBUG if verbose > 1 else logging.INFO if verbose else logging.WARNING)
     logging.basicConfig(level=level, format="auv-replay: %(levelname)s: %(message)s", stream=sys.stderr, force=True)
-    logging.captureWarnings(True)
+    import warnings
+
+    warnings.showwarning = _show_warning
     root = ctx.find_root()
     if root.obj is None:
         root.obj = {}
