@@ -57,8 +57,19 @@ def summarise(res: LogResult, paths: list[Path], max_gap_s: float) -> dict:
                     "rate_hz": round(tp.rate_hz, 3) if tp.rate_hz else None, "roles": tp.roles} for tp in res.topics],
         "columns": columns,
         "metadata": df.attrs.get("metadata") or {},
+        "frame_fit": _frame_fit(df.attrs.get("frame_fit")),
         "warnings": df.attrs.get("warnings", []),
     }
+
+
+def _frame_fit(fit: dict | None) -> dict | None:
+    """The GPS placement of a local frame, in the units a person reads (degrees, metres)."""
+    if not fit:
+        return None
+    return {"source": fit["source"], "origin": {"lat": fit["origin"][0], "lon": fit["origin"][1]},
+            "rotation_deg": math.degrees(fit["rotation"]), "rotation_se_deg": math.degrees(fit["rotation_se"]),
+            "rotation_applied": fit["rotated"], "residual_rms_m": fit["rms_m"], "fixes": fit["fixes"],
+            "outliers": fit["outliers"], "drift": fit["drift"]}
 
 
 def render(info: dict) -> str:
@@ -70,7 +81,11 @@ def render(info: dict) -> str:
     if info["vehicle"]:
         lines.append(f"vehicle   {info['vehicle']}")
     if info["origin"]:
-        lines.append(f"origin    {info['origin']['lat']:.7f}, {info['origin']['lon']:.7f}")
+        ff = info.get("frame_fit")
+        how = (f"  (placed by {ff['fixes']} GPS fixes: rotation {ff['rotation_deg']:+.2f}° ± {ff['rotation_se_deg']:.2f}°"
+               f"{'' if ff['rotation_applied'] else ' not applied'}, residual RMS {ff['residual_rms_m']:.2f} m, "
+               f"{ff['outliers']} outliers{', DRIFTS' if ff['drift'] else ''})") if ff else ""
+        lines.append(f"origin    {info['origin']['lat']:.7f}, {info['origin']['lon']:.7f}{how}")
     lines.append(f"status    {info['status']}" + (f": {info['recovery']}" if info["recovery"] else ""))
     for d in info["recovery_details"]:
         lines.append(f"          {d}")

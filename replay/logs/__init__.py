@@ -30,14 +30,19 @@ def detect_format(paths: list[Path]) -> str:
     if p.is_dir():
         if any(p.glob("*.bag")):
             return "ros1"
+        if (p / "metadata.yaml").is_file():
+            return "rosbag2"
         logs = sorted(q.name for q in p.iterdir() if q.suffix.lower() in FORMATS and q.is_file())
-        if (p / "metadata.yaml").exists() and logs:
-            raise BadInputError(f"{p}: a ROS 2 bag folder; pass its file {logs[0]}")
         if logs:
             shown = ", ".join(logs[:8]) + (f" and {len(logs) - 8} more" if len(logs) > 8 else "")
             raise BadInputError(f"{p}: a folder of {len(logs)} log(s) ({shown}); pass one of them "
                                 "(only ROS 1 split bags are read as a folder)")
         raise BadInputError(f"{p}: folder holds no log (.bag, .mcap, .csv)")
+    if p.suffix.lower() == ".db3":
+        if (p.parent / "metadata.yaml").is_file():
+            raise BadInputError(f"{p}: one file of a ROS 2 bag; pass its folder {p.parent}")
+        raise BadInputError(f"{p}: a ROS 2 sqlite3 bag file without its metadata.yaml; pass the bag folder that "
+                            "`ros2 bag record` wrote (it holds metadata.yaml)")
     fmt = FORMATS.get(p.suffix.lower())
     if fmt:
         return fmt
@@ -50,7 +55,8 @@ def detect_format(paths: list[Path]) -> str:
         return "mcap"
     if head.startswith(b"#ROSBAG"):
         return "ros1"
-    raise BadInputError(f"{p}: unknown log format {p.suffix or '(no extension)'}; readable are .mcap, .bag, .csv")
+    raise BadInputError(f"{p}: unknown log format {p.suffix or '(no extension)'}; readable are .mcap, .bag, .csv and "
+                        "ROS 2 bag folders (metadata.yaml with .db3 or .mcap)")
 
 
 def check_paths(paths: list[Path]) -> None:
@@ -75,7 +81,8 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
     fmt = detect_format(paths)
     from .table import start_hashing
 
-    start_hashing([q for p in paths for q in (sorted(p.glob("*.bag")) if p.is_dir() else [p])])
+    start_hashing([q for p in paths for q in (sorted(p.glob("*.bag")) + sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
+                                              if p.is_dir() else [p])])
     if fmt != "ros1" and len(paths) > 1:
         raise BadInputError(f"{paths[1]}: only ROS 1 bags come as split sets; pass one {fmt} file")
     try:
@@ -83,6 +90,10 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
             from .mcaplog import read_mcap
 
             table, topics, rec = read_mcap(paths[0], overrides)
+        elif fmt == "rosbag2":
+            from .rosbag2 import read_rosbag2
+
+            table, topics, rec = read_rosbag2(paths[0], overrides)
         elif fmt == "ros1":
             from .ros1 import read_ros1
 

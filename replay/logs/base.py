@@ -179,6 +179,8 @@ def assemble(
 
     origin = overrides.origin
     utm_zone = overrides.utm_zone
+    frame_fit = None
+    rotated_source = None
     pos = _pick(streams_by_topic, plan, "position")
     gps = _pick(streams_by_topic, plan, "gps")
     latlon_st = gps if gps is not None and "lat" in gps.data else (pos if pos is not None and "lat" in pos.data else None)
@@ -187,11 +189,36 @@ def assemble(
     if pos is not None:
         d = pos.data
         if "x" in d:
-            feed("x", pos, d["x"], "position")
-            feed("y", pos, d["y"], "position")
-            # A local navigation frame: its geodetic origin is what the log says, if anything.
+            # A local navigation frame: its geodetic origin is what the log says, or --origin;
+            # failing both, where the GPS fixes logged at the same time place it.
             md_origin = (metadata or {}).get("origin")
             origin = tuple(md_origin) if isinstance(md_origin, (list, tuple)) and len(md_origin) == 2 else overrides.origin
+            px, py = d["x"], d["y"]
+            if origin is None and latlon_st is not None and latlon_st is not pos:
+                frame_fit = geo.fit_local_frame(pos.t_ns, px, py, latlon_st.t_ns, latlon_st.data["lat"],
+                                                latlon_st.data["lon"], overrides.max_gap_s * 1e9)
+                if frame_fit is not None:
+                    origin = frame_fit["origin"]
+                    th = frame_fit["rotation"]
+                    rotate = abs(th) > max(math.radians(geo.ROTATION_MIN_DEG), 3 * frame_fit["rotation_se"])
+                    frame_fit["rotated"] = rotate
+                    frame_fit["source"] = f"{pos.source} placed by {latlon_st.source}"
+                    if rotate:
+                        c, s_ = math.cos(th), math.sin(th)
+                        px, py = c * px - s_ * py, s_ * px + c * py
+                        rotated_source = pos.source
+                    msg = (f"{pos.source}: a local frame without a geodetic origin, placed by {frame_fit['fixes']} GPS "
+                           f"fixes of {latlon_st.source}: origin {origin[0]:.7f}, {origin[1]:.7f}, rotation "
+                           f"{math.degrees(th):+.2f}° ± {math.degrees(frame_fit['rotation_se']):.2f}°"
+                           f"{' (applied)' if rotate else ' (not significant, not applied)'}, residual RMS "
+                           f"{frame_fit['rms_m']:.2f} m, {frame_fit['outliers']} outlier fix(es)")
+                    warnings.append(msg)
+                    if frame_fit["drift"]:
+                        warnings.append(f"{pos.source}: drifts against the GPS (residual RMS {frame_fit['rms_m']:.1f} m, "
+                                        f"{frame_fit['outliers']} of {frame_fit['fixes']} fixes beyond 3 m): dead "
+                                        "reckoning? positions far from the start may be off by that much")
+            feed("x", pos, px, "position")
+            feed("y", pos, py, "position")
         elif "lat" in d and np.any(np.isfinite(d["lat"]) & (d["lat"] != 0)) and origin is not None:
             n, e = geo.ned_from_geodetic(d["lat"], d["lon"], origin)
             feed("x", pos, n, "position")
@@ -244,6 +271,8 @@ def assemble(
                                 f"message type is documented in {documented}; force with --heading-units")
             if units_used == "deg":
                 psi = np.radians(psi)
+        if rotated_source is not None and head.source == rotated_source:
+            psi = psi + frame_fit["rotation"]  # the heading of the rotated local frame, now from true North
         feed("psi", head, psi, "heading")
     vel = _pick(streams_by_topic, plan, "velocity")
     if vel is not None and "u" in vel.data:
@@ -309,5 +338,7 @@ def assemble(
         "recovery": recovery.summary(float(df.t.iloc[-1]) if len(df) else None) if recovery and recovery.damaged else None,
         "warnings": warnings,
         "heading_units": units_used,
+        "frame_fit": None if frame_fit is None else {k: (list(v) if isinstance(v, tuple) else v)
+                                                     for k, v in frame_fit.items()},
     })
     return df
