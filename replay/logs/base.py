@@ -200,7 +200,10 @@ def assemble(
                 if frame_fit is not None:
                     origin = frame_fit["origin"]
                     th = frame_fit["rotation"]
-                    rotate = abs(th) > max(math.radians(geo.ROTATION_MIN_DEG), 3 * frame_fit["rotation_se"])
+                    # turned only when the fit is trustworthy: a frame that drifts against the
+                    # GPS (or a GPS that is not this vehicle's) gets its origin, not a rotation
+                    rotate = (abs(th) > max(math.radians(geo.ROTATION_MIN_DEG), 3 * frame_fit["rotation_se"])
+                              and not frame_fit["drift"])
                     frame_fit["rotated"] = rotate
                     frame_fit["source"] = f"{pos.source} placed by {latlon_st.source}"
                     if rotate:

@@ -66,11 +66,14 @@ def _read(cls, body):
     return cls.read(ReadDataStream(io.BytesIO(bytes(body))))
 
 
-def _parse_chunk_header(buf, off: int, end_of_file: int) -> tuple[ChunkRef, int] | None:
-    """Chunk at buf[off] (its opcode); returns the ref and the record end, or None if no chunk."""
+def _parse_chunk_header(buf, off: int, end_of_file: int, length: int | None = None) -> tuple[ChunkRef, int] | None:
+    """Chunk at buf[off] (its opcode); returns the ref and the record end, or None if no chunk.
+    `length` overrides the record's own length field (from an intact summary's chunk index,
+    when that field is damaged). Fields after the known ones are ignored, as the spec says."""
     if off + 9 + _CHUNK_FIXED.size + 4 > end_of_file or buf[off] != OP_CHUNK:
         return None
-    length = struct.unpack_from("<Q", buf, off + 1)[0]
+    if length is None:
+        length = struct.unpack_from("<Q", buf, off + 1)[0]
     p = off + 9
     _, _, usize, crc = _CHUNK_FIXED.unpack_from(buf, p)
     p += _CHUNK_FIXED.size
@@ -86,7 +89,7 @@ def _parse_chunk_header(buf, off: int, end_of_file: int) -> tuple[ChunkRef, int]
     p += 4 + clen
     rlen = struct.unpack_from("<Q", buf, p)[0]
     p += 8
-    if length != _CHUNK_FIXED.size + 4 + clen + 8 + rlen or usize > 1 << 34:
+    if length < _CHUNK_FIXED.size + 4 + clen + 8 + rlen or usize > 1 << 34:
         return None
     rec_end = off + 9 + length
     ref = ChunkRef(off, p, rlen, usize, crc, comp)
@@ -111,13 +114,53 @@ def _resync(buf, start: int, size: int) -> int | None:
                 best = cand if best is None else min(best, cand)
                 break
             pos = hit + 1
-    return best
+    plain = _resync_uncompressed(buf, start + 1, best if best is not None else stop, size)
+    return plain if plain is not None else best
 
 
-def _skip_damage(buf, off: int, size: int, rec: Recovery, why: str) -> int | None:
-    """Record damage at `off`; the offset of the next plausible chunk, or None (reading stops)."""
+def _resync_uncompressed(buf, start: int, stop: int, size: int) -> int | None:
+    """The next uncompressed chunk (what rosbags-convert writes): no compression name to
+    search for, so every chunk opcode whose compression length is 0 is a candidate, checked
+    by the header's own consistency."""
+    view = np.frombuffer(buf, np.uint8, count=stop - start, offset=start) if stop > start else np.zeros(0, np.uint8)
+    for i in np.flatnonzero(view == OP_CHUNK)[:200_000]:
+        cand = start + int(i)
+        if cand + 45 <= size and bytes(buf[cand + 37:cand + 41]) == b"\x00\x00\x00\x00" \
+                and _parse_chunk_header(buf, cand, size) is not None:
+            return cand
+    return None
+
+
+def summary_chunk_offsets(buf, size: int) -> dict[int, int]:
+    """Chunk start offset -> record length from an intact summary's ChunkIndex records (empty
+    when the footer or the summary is missing or damaged)."""
+    out: dict[int, int] = {}
+    foot = size - len(MAGIC) - 29
+    if foot < len(MAGIC) or bytes(buf[size - len(MAGIC):size]) != MAGIC or buf[foot] != OP_FOOTER:
+        return out
+    summary_start = struct.unpack_from("<Q", buf, foot + 9)[0]
+    off = summary_start
+    if not len(MAGIC) <= off < foot:
+        return out
+    while off + 9 <= foot:
+        op = buf[off]
+        length = struct.unpack_from("<Q", buf, off + 1)[0]
+        if off + 9 + length > foot:
+            return {}
+        if op == 0x08 and length >= 32:  # ChunkIndex: start and end time, then offset and length
+            start, clen = struct.unpack_from("<QQ", buf, off + 9 + 16)
+            if start + clen <= size:
+                out[int(start)] = int(clen)
+        off += 9 + length
+    return out
+
+
+def _skip_damage(buf, off: int, size: int, rec: Recovery, why: str, index: dict[int, int] | None = None) -> int | None:
+    """Record damage at `off`; the offset of the next plausible chunk, or None (reading stops).
+    An intact summary's chunk index says where the next chunk starts; without it, a search."""
     rec.damaged = True
-    nxt = _resync(buf, off + 1, size)
+    later = [o for o in (index or {}) if o > off]
+    nxt = min(later) if later else _resync(buf, off + 1, size)
     if nxt is None:
         rec.stopped_at = f"byte {off} of {size} ({why})"
     else:
@@ -133,7 +176,7 @@ def _message_index(buf, start: int, end: int) -> tuple[int, int, int, int] | Non
     if end - start < 6:
         return None
     ch, nbytes = struct.unpack_from("<HI", buf, start)
-    if nbytes % 16 or start + 6 + nbytes != end:
+    if nbytes % 16 or start + 6 + nbytes > end:  # fields after the entries are ignored (spec)
         return None
     if nbytes == 0:
         return ch, 0, 0, 0
@@ -168,6 +211,8 @@ def scan(buf, size: int, label: str) -> Scan:
         raise BadInputError(f"{label}: not an MCAP file (bad magic); convert it or check the path")
     off = len(MAGIC)
     last_chunk: ChunkRef | None = None
+    index = summary_chunk_offsets(buf, size)
+    unknown = 0
     while off < size:
         if off + 9 > size:
             rec.damaged = True
@@ -176,23 +221,43 @@ def scan(buf, size: int, label: str) -> Scan:
         op = buf[off]
         length = struct.unpack_from("<Q", buf, off + 1)[0]
         end = off + 9 + length
+        if op not in KNOWN_OPS and op < 0x80 and end <= size and _frames_next(buf, end, size):
+            unknown += 1  # a record this reader does not know: skipped by its length (spec)
+            off = end
+            continue
         if op not in KNOWN_OPS and op < 0x80 or (end > size and op != OP_CHUNK):
             if end > size and op in KNOWN_OPS:
                 rec.damaged = True
                 rec.stopped_at = f"byte {off} of {size} (file truncated inside a record)"
                 break
-            off = _skip_damage(buf, off, size, rec, "damaged record framing")
+            off = _skip_damage(buf, off, size, rec, "damaged record framing", index)
             if off is None:
                 break
             continue
         if op == OP_CHUNK:
             parsed = _parse_chunk_header(buf, off, size)
+            if off in index and (parsed is None or parsed[1] != off + index[off]):
+                # the chunk's own length field is damaged; the summary's chunk index knows it
+                alt = _parse_chunk_header(buf, off, size, index[off] - 9)
+                if alt is not None:
+                    parsed = alt
+                    rec.damaged = True
+                    rec.details.append(f"chunk at byte {off}: its header's length is damaged; read with the length "
+                                       "the summary's chunk index gives")
+                    end = off + index[off]
             if parsed is None:
-                off = _skip_damage(buf, off, size, rec, "damaged chunk header")
+                off = _skip_damage(buf, off, size, rec, "damaged chunk header", index)
                 if off is None:
                     break
                 continue
             ref, _ = parsed
+            if ref.truncated:
+                # a length reaching past the end of the file, with a chunk after it: a damaged
+                # length field, not the last chunk of a cut file
+                nxt = _resync(buf, off + 1, size)
+                if nxt is not None:
+                    off = _skip_damage(buf, off, size, rec, "damaged chunk length", index)
+                    continue
             sc.chunks.append(ref)
             last_chunk = ref
             if ref.truncated:
@@ -237,7 +302,20 @@ def scan(buf, size: int, label: str) -> Scan:
     if not sc.footer and not rec.damaged:
         rec.damaged = True
         rec.stopped_at = f"byte {size} of {size} (no footer: the writer did not finish)"
+    if unknown:
+        rec.details.append(f"skipped {unknown} record(s) of an opcode this reader does not know, by their length")
     return sc
+
+
+def _frames_next(buf, off: int, size: int) -> bool:
+    """Whether a record boundary at `off` is plausible: the end of the file, or a record of a
+    known (or user) opcode that fits in the file."""
+    if off == size or (off + len(MAGIC) == size and bytes(buf[off:size]) == MAGIC):
+        return True
+    if off + 9 > size:
+        return False
+    op = buf[off]
+    return (op in KNOWN_OPS or op >= 0x80) and off + 9 + struct.unpack_from("<Q", buf, off + 1)[0] <= size
 
 
 def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
@@ -292,8 +370,13 @@ class McapLog:
     # those chunks whose channels are unknown until every channel is known.
     def _ensure_channels(self) -> None:
         known = self.scan.channels
+
+        def all_known(ref) -> bool:  # channels and their schemas (a writer may repeat only the channels)
+            return ref.channels is not None and all(
+                c in known and (not known[c].schema_id or known[c].schema_id in self.scan.schemas) for c in ref.channels)
+
         for ref in self.scan.chunks:
-            if ref.channels is not None and ref.channels <= set(known):
+            if all_known(ref):
                 continue
             data = _chunk_records(self.buf, ref, Recovery())
             if data is None:
@@ -325,12 +408,25 @@ class McapLog:
             counts[ch] = counts.get(ch, 0) + 1
             first[ch] = min(first.get(ch, lt), lt)
             last[ch] = max(last.get(ch, lt), lt)
-        out = []
+        # Channels of one topic and one schema (a merge, a reconnect) are one topic.
+        by_topic: dict[str, TopicInfo] = {}
         for ch_id, ch in sorted(self.scan.channels.items()):
             schema = self.scan.schemas.get(ch.schema_id)
-            out.append(TopicInfo(ch.topic, schema.name if schema else "(no schema)", counts.get(ch_id, 0),
-                                 first.get(ch_id), last.get(ch_id)))
-        return out
+            name = schema.name if schema else "(no schema)"
+            ti = by_topic.get(ch.topic)
+            if ti is None:
+                by_topic[ch.topic] = TopicInfo(ch.topic, name, counts.get(ch_id, 0), first.get(ch_id), last.get(ch_id))
+                continue
+            if ti.type != name:
+                self.scan.recovery.details.append(f"{ch.topic}: channel {ch_id} carries {name}, another channel "
+                                                  f"{ti.type}; only the {ti.type} messages are read")
+                continue
+            ti.count += counts.get(ch_id, 0)
+            for attr, pick in (("first_ns", min), ("last_ns", max)):
+                v = (first if attr == "first_ns" else last).get(ch_id)
+                if v is not None:
+                    setattr(ti, attr, v if getattr(ti, attr) is None else pick(getattr(ti, attr), v))
+        return list(by_topic.values())
 
     def _decoder(self, ch):
         schema = self.scan.schemas.get(ch.schema_id)
@@ -352,10 +448,17 @@ class McapLog:
 
         Each chunk is decoded as soon as it is inflated and then let go, so memory holds one
         chunk's bytes plus the decoded columns, not the whole file inflated."""
-        by_topic = {ch.topic: ch for ch in self.scan.channels.values()}
-        chans = {by_topic[t].id: t for t in wanted if t in by_topic}
+        schema_of = {}
+        chans = {}  # every channel of a wanted topic whose schema is the topic's first
+        for ch in sorted(self.scan.channels.values(), key=lambda c: c.id):
+            if ch.topic not in wanted:
+                continue
+            sch = self.scan.schemas.get(ch.schema_id)
+            name = sch.name if sch else ""
+            if schema_of.setdefault(ch.topic, name) == name:
+                chans[ch.id] = ch.topic
         rec = self.scan.recovery
-        pieces: dict[int, list[Stream]] = {c: [] for c in chans}
+        pieces: dict[str, list[Stream]] = {t: [] for t in set(chans.values())}
         self._bad: dict[int, int] = {}
         n_read = 0
         for ref in self.scan.chunks:
@@ -376,7 +479,7 @@ class McapLog:
                 st = self._decode_piece(self.scan.channels[ch], times[sel], data, offs[sel] + 22, lens[sel] - 22,
                                         wanted[chans[ch]])
                 if st is not None:
-                    pieces[ch].append(st)
+                    pieces[chans[ch]].append(st)
                 n_read += int(np.count_nonzero(sel))
             del data
         for ch, lt, o, n in self.scan.loose:
@@ -385,14 +488,19 @@ class McapLog:
                                         np.frombuffer(self.buf, np.uint8, n, o) if n else np.zeros(0, np.uint8),
                                         np.array([0]), np.array([n]), wanted[chans[ch]])
                 if st is not None:
-                    pieces[ch].append(st)
+                    pieces[chans[ch]].append(st)
                 n_read += 1
         streams = {}
         for ch, topic in chans.items():
             if self._bad.get(ch):
                 rec.details.append(f"{topic}: {self._bad[ch]} message(s) failed to decode and were dropped")
-            if pieces[ch]:
-                streams[topic] = concat_streams(pieces[ch])
+        for topic, parts in pieces.items():
+            if parts:
+                st = concat_streams(parts)
+                if st.t_ns.size > 1 and np.any(np.diff(st.t_ns) < 0):  # channels interleave in time
+                    order = np.argsort(st.t_ns, kind="stable")
+                    st = Stream(st.source, st.kind, st.t_ns[order], {k: v[order] for k, v in st.data.items()})
+                streams[topic] = st
         rec.messages = n_read
         return streams, n_read
 
