@@ -178,3 +178,43 @@ def test_heading_override_reads_radian_stacks(tmp_path, homing_sensed):
 
     df_deg = read_log(paths)
     assert df_deg.attrs["heading_units"] == "deg"
+
+
+@pytest.mark.parametrize("compression", ["bz2", "lz4"])
+def test_a_flipped_byte_in_a_compressed_chunk_costs_only_that_chunk(tmp_path, homing_sensed, compression):
+    """Before: exit 2 'cannot read as ros1: OSError: Invalid data stream' (bz2) or
+    'LZ4F_decompress failed' (lz4) for the whole bag."""
+    paths = write_medusa_bags(tmp_path / compression, homing_sensed, START_NS, ORIGIN, compression=compression)
+    full = open_log(paths).table
+    buf = bytearray(paths[0].read_bytes())
+    from tests.test_hostile import bag_records
+
+    chunks = [r for r in bag_records(bytes(buf)) if r[1][b"op"][1] == b"\x05"]
+    assert len(chunks) >= 3
+    _, _, d0, dlen = chunks[len(chunks) // 2]
+    # bz2 checks its blocks' CRCs, so any byte will do; an lz4 frame without a content
+    # checksum decodes a flipped literal silently, so its frame header is hit instead
+    buf[d0 + (dlen // 2 if compression == "bz2" else 1)] ^= 0xFF
+    bad = tmp_path / f"flip_{compression}.bag"
+    bad.write_bytes(bytes(buf))
+    res = open_log(bad)
+    assert res.recovery.damaged and res.recovery.dropped_chunks == 1
+    assert len(res.table) >= (1 - 2 / len(chunks)) * len(full)
+
+
+def test_a_bag_cut_inside_a_chunk_says_where_reading_stopped(tmp_path, homing_sensed):
+    paths = write_medusa_bags(tmp_path / "one", homing_sensed, START_NS, ORIGIN)
+    data = paths[0].read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    res = open_log(cut)
+    assert res.recovery.stopped_at and "cut.bag byte" in res.recovery.stopped_at
+    assert "stopped at" in res.table.attrs["recovery"]
+
+
+def test_a_missing_middle_bag_of_a_split_set_is_said(medusa_bags):
+    folder, paths = medusa_bags
+    res = open_log([paths[0], paths[2]])
+    assert res.recovery.damaged
+    assert any(f"missing {paths[1].name}" in d for d in res.recovery.details)
+    assert not open_log(paths).recovery.damaged

@@ -115,6 +115,9 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                 elif op in (2, 7):
                     handle(header, data)
                 if partial:
+                    rec.damaged = True
+                    rec.stopped_at = f"{path.name} byte {start} of {size} (cut inside a chunk; its first " \
+                                     f"{rec.salvaged_messages} message(s) salvaged)"
                     break
         except EOFError as exc:
             rec.stopped_at = f"{path.name} {exc}"
@@ -160,6 +163,22 @@ def _bounded(decompressor):
     return lambda data: bytes(inflate(comp, data))
 
 
+def missing_splits(paths: list[Path]) -> list[str]:
+    """The files a split set (NAME_0.bag, NAME_1.bag, ...) lacks between the first and the
+    last given."""
+    import re
+
+    groups: dict[tuple[Path, str], set[int]] = {}
+    for p in paths:
+        m = re.fullmatch(r"(.*)_(\d+)\.bag", p.name)
+        if m:
+            groups.setdefault((p.parent, m.group(1)), set()).add(int(m.group(2)))
+    out = []
+    for (_, prefix), idx in groups.items():
+        out += [f"{prefix}_{i}.bag" for i in range(min(idx), max(idx) + 1) if i not in idx]
+    return out
+
+
 def bag_paths(paths: list[Path]) -> list[Path]:
     out: list[Path] = []
     for p in paths:
@@ -177,6 +196,11 @@ def read_ros1(paths: list[Path], overrides: Overrides):
 
     paths = bag_paths(paths)
     rec = Recovery()
+    missing = missing_splits(paths)
+    if missing:
+        rec.damaged = True
+        rec.details.append(f"the split set is missing {', '.join(missing)} (rosbag record --split numbers its "
+                           "files): the log has a gap there")
     files = []
     for p in paths:
         try:
