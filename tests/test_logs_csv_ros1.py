@@ -218,3 +218,46 @@ def test_a_missing_middle_bag_of_a_split_set_is_said(medusa_bags):
     assert res.recovery.damaged
     assert any(f"missing {paths[1].name}" in d for d in res.recovery.details)
     assert not open_log(paths).recovery.damaged
+
+
+# --- CSV exports from other stacks (issue 11, part 5) --------------------------------------
+
+@pytest.mark.parametrize("boot_us", [68_760_000, 3_600_000_000])  # a minute and an hour after boot
+def test_px4_ulog2csv_local_position_reads_in_microseconds(tmp_path, homing_truth, boot_us):
+    """pyulog's `ulog2csv` vehicle_local_position: `timestamp` in microseconds since boot, x/y
+    NED metres, heading in radians. Before: a 69 s flight read as 68,829,880 s with 677 gaps
+    (and an hour after boot, as an epoch time in 2084)."""
+    tr = homing_truth[homing_truth.t <= 69.0].iloc[::2]
+    path = tmp_path / "log_0_vehicle_local_position_0.csv"
+    pd.DataFrame({"timestamp": boot_us + np.round(tr.t.to_numpy() * 1e6).astype(np.int64), "ref_timestamp": 0,
+                  "x": tr.x, "y": tr.y, "z": 0.0, "vx": 0.0, "vy": 0.0,
+                  "heading": np.angle(np.exp(1j * tr.psi.to_numpy()))}).to_csv(path, index=False)
+    res = open_log(path)
+    df = res.table
+    assert df.attrs["time_units"] == "us"
+    assert df.t.iloc[-1] == pytest.approx(69.0, abs=0.2) and df.attrs["start_utc_ns"] is None
+    assert np.nanmax(np.abs(df.x.to_numpy() - np.interp(df.t + tr.t.iloc[0], tr.t, tr.x))) < 1e-6
+
+
+def test_px4_gps_in_1e7_degrees_is_converted(tmp_path, homing_truth):
+    import pymap3d
+
+    tr = homing_truth.iloc[::10]
+    lat, lon, _ = pymap3d.ned2geodetic(tr.x.to_numpy(), tr.y.to_numpy(), 0.0, ORIGIN[0], ORIGIN[1], 0.0)
+    path = tmp_path / "log_0_vehicle_gps_position_0.csv"
+    pd.DataFrame({"timestamp": 5_000_000 + np.round(tr.t.to_numpy() * 1e6).astype(np.int64),
+                  "lat": np.round(lat * 1e7).astype(np.int64), "lon": np.round(lon * 1e7).astype(np.int64),
+                  "heading": tr.psi.to_numpy() % (2 * np.pi)}).to_csv(path, index=False)
+    res = open_log(path)
+    df = res.table
+    assert df.lat.max() < 90 and df.lat.iloc[0] == pytest.approx(lat[0], abs=1e-7)
+    assert any("1e-7 degrees" in w for w in df.attrs["warnings"])
+    n, e = ned_from_geodetic(df.lat.to_numpy(), df.lon.to_numpy(), ORIGIN)
+    assert np.max(np.abs(n - np.interp(df.t, tr.t - tr.t.iloc[0], tr.x))) < 0.05
+
+
+def test_an_out_of_range_latitude_is_never_written_as_degrees(tmp_path):
+    path = tmp_path / "bad.csv"
+    pd.DataFrame({"t": np.arange(50) * 0.1, "lat": 1e12, "lon": 1e12, "heading": 10.0}).to_csv(path, index=False)
+    with pytest.raises(BadInputError, match="no latitude"):
+        open_log(path)

@@ -301,8 +301,9 @@ def assemble(
             damage = f"; the log is damaged: {recovery.summary(None)}"
             if recovery.details:
                 damage += f" ({recovery.details[0]})"
+        how = "--column x=COLUMN --column y=COLUMN" if fmt == "csv" else "--topic position=TOPIC"
         raise BadInputError(f"{label}: no navigation data (position or heading) found; {seen or 'nothing readable'}"
-                            f"{damage}; map one with --topic position=TOPIC")
+                            f"{damage}; map one with {how}")
     cleaned: dict[str, Stream] = {}
     for col, st in feeds.items():
         t, data, reordered, empty = clean_times(st.t_ns, st.data)

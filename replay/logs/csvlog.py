@@ -163,6 +163,36 @@ def _numeric(s: pd.Series) -> np.ndarray:
     return pd.to_numeric(s, errors="coerce").to_numpy(dtype=float)
 
 
+EPOCH_S = (9.5e8, 4.1e9)  # 2000 to 2100: a time in this range (in some unit) is an epoch time
+
+
+def _time_unit_from_values(v: np.ndarray) -> str:
+    """The unit of a numeric time column, from its sample spacing and its magnitude together.
+
+    The candidates are the units in which the median step is a plausible sample interval
+    (1 ms to 10 s). Of those, one whose magnitude reads as an epoch time (2000 to 2100) wins;
+    else the magnitude rule's unit, else the one whose step is nearest 0.1 s. So PX4's
+    `timestamp` (microseconds since boot, a median near 1e8 or, an hour after boot, 4e9) is
+    microseconds, not seconds since 1973 or 2096."""
+    if v.size == 0:
+        return "s"
+    mag = float(np.median(np.abs(v)))
+    by_mag = "ns" if mag > 1e17 else "us" if mag > 1e14 else "ms" if mag > 1e11 else "s"
+    steps = np.diff(np.unique(v))
+    units = ("ns", "us", "ms", "s")
+    if steps.size:
+        step = float(np.median(steps))
+        ok = [u for u in units if 1e-3 <= step * TIME_UNITS[u] / 1e9 <= 10.0] or list(units)
+    else:
+        step, ok = None, list(units)
+    for unit in ok:
+        if EPOCH_S[0] <= mag * TIME_UNITS[unit] / 1e9 <= EPOCH_S[1]:
+            return unit
+    if by_mag in ok or step is None:
+        return by_mag
+    return min(ok, key=lambda u: abs(math.log10(step * TIME_UNITS[u] / 1e9 / 0.1)))
+
+
 def parse_time(col: pd.Series, name: str, unit_note: str | None, units: str, label: str) -> tuple[np.ndarray, bool, str]:
     """Integer ns and whether they are absolute (UTC)."""
     values = _numeric(col)
@@ -187,8 +217,7 @@ def parse_time(col: pd.Series, name: str, unit_note: str | None, units: str, lab
         elif m:
             units = m.group(1)
         else:
-            mag = float(np.median(np.abs(finite))) if finite.size else 0.0
-            units = "ns" if mag > 1e17 else "us" if mag > 1e14 else "ms" if mag > 1e11 else "s"
+            units = _time_unit_from_values(finite)
     mag_s = float(np.median(np.abs(finite))) * TIME_UNITS[units] / 1e9 if finite.size else 0.0
     absolute = mag_s > 3e8  # later than 1979: epoch time
     return values * TIME_UNITS[units], absolute, units
@@ -238,7 +267,19 @@ def read_csv(path: Path, overrides: Overrides):
     elif "northing" in cols and "easting" in cols:
         add("position", "nav", ("northing", "easting"), {"utm_n": frame["northing"], "utm_e": frame["easting"]})
     if "lat" in cols and "lon" in cols:
-        add("gps", "gps", ("lat", "lon"), {"lat": frame["lat"], "lon": frame["lon"]})
+        lat, lon = frame["lat"], frame["lon"]
+        fl, fo = lat[np.isfinite(lat)], lon[np.isfinite(lon)]
+        if fl.size and np.median(np.abs(fl)) > 90:
+            if np.all(np.abs(fl) <= 90e7) and np.all(np.abs(fo) <= 180e7) and np.median(np.abs(fl)) > 1e4:
+                # PX4's vehicle_gps_position (and MAVLink) give degrees x 1e7 as integers
+                lat, lon = lat / 1e7, lon / 1e7
+                warnings.append(f"{label}: columns {cols['lat']!r}/{cols['lon']!r} are in 1e-7 degrees (e.g. "
+                                f"{fl[0]:.0f}); converted to degrees")
+            else:
+                raise BadInputError(f"{label}: column {cols['lat']!r} reaches {np.max(np.abs(fl)):g}, which is no "
+                                    "latitude in degrees (nor in 1e-7 degrees); name the right column with "
+                                    "--column lat=COLUMN")
+        add("gps", "gps", ("lat", "lon"), {"lat": lat, "lon": lon})
         if "position" not in plan:
             plan["position"] = plan["gps"]
     heading_units_default = {}
