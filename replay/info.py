@@ -53,7 +53,7 @@ def summarise(res: LogResult, paths: list[Path], max_gap_s: float) -> dict:
         "status": "damaged, recovered" if res.recovery.damaged else "intact",
         "recovery": df.attrs.get("recovery"),
         "recovery_details": res.recovery.details,
-        "topics": [{"name": tp.name, "type": tp.type, "count": tp.count,
+        "topics": [{"name": tp.name, "type": tp.type, "count": tp.count, "read": tp.read,
                     "rate_hz": round(tp.rate_hz, 3) if tp.rate_hz else None, "roles": tp.roles} for tp in res.topics],
         "columns": columns,
         "metadata": df.attrs.get("metadata") or {},
@@ -89,12 +89,13 @@ def render(info: dict) -> str:
     lines.append(f"status    {info['status']}" + (f": {info['recovery']}" if info["recovery"] else ""))
     for d in info["recovery_details"]:
         lines.append(f"          {d}")
-    lines.append("streams")
+    lines.append("streams (messages in the log's index or headers; how many were read, where fewer)")
     width = max([len(tp["name"]) for tp in info["topics"]] + [10])
     for tp in info["topics"]:
         rate = f"{tp['rate_hz']:7.2f} Hz" if tp["rate_hz"] else "       - Hz"
         roles = ", ".join(tp["roles"]) if tp["roles"] else "-"
-        lines.append(f"  {tp['name']:<{width}}  {tp['type']:<32} {tp['count']:>8}  {rate}  {roles}")
+        read = "" if tp.get("read") is None or tp["read"] == tp["count"] else f" (read {tp['read']})"
+        lines.append(f"  {tp['name']:<{width}}  {tp['type']:<32} {tp['count']:>8}  {rate}  {roles}{read}")
     lines.append("canonical columns (valid samples, gaps, longest gap, source)")
     for c, v in info["columns"].items():
         lines.append(f"  {c:<4} {v['valid']:>8}  {v['gaps']:>3} gap(s)  longest {v['longest_gap_s']:.2f} s  {v['source'] or ''}")

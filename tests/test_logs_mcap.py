@@ -15,7 +15,7 @@ from replay.errors import BadInputError
 from replay.logs import Overrides, open_log, read_log
 from replay.logs.cdr import decode_odometry_block, encode_odometry, encode_navsatfix
 from replay.logs.msgdefs import definition
-from tests.conftest import ORIGIN, START_NS
+from tests.conftest import ORIGIN, START_NS, run_cli
 
 
 def generic_decode(type_name, data):
@@ -678,3 +678,42 @@ def test_resync_finds_an_uncompressed_chunk_without_a_summary(tmp_path):
     res = open_log(path)
     per_chunk = n / len(chunks)
     assert n - 2 * per_chunk <= len(res.table) < n
+
+
+def test_info_shows_indexed_and_read_counts_after_a_dropped_chunk(tmp_path):
+    """Before: the index's per-topic count (3,952) although 3,389 rows were recovered."""
+    path = tmp_path / "z.mcap"
+    n = spec_mcap(path, n=2000, chunk_size=8192, compression="zstd")
+    chunks = chunk_offsets(path)
+    off, length = chunks[3]
+    buf = bytearray(path.read_bytes())
+    buf[off + length - 20] ^= 0xFF  # inside the compressed records: the CRC or the codec says so
+    path.write_bytes(bytes(buf))
+    res = open_log(path)
+    t = next(t for t in res.topics if t.name == "/v/odom")
+    assert res.recovery.dropped_chunks == 1
+    assert t.count == n and t.read == len(res.table) < n
+    assert res.recovery.messages == t.read
+    text = run_cli("info", path).stdout
+    assert f"(read {t.read})" in text and "of the topics read" in text
+
+
+def test_record_times_near_zero_are_not_called_utc(tmp_path):
+    """Before: start_utc 1970-01-01T00:00:47Z."""
+    path = tmp_path / "boot.mcap"
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start("ros2", "test")
+        sid = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", definition("nav_msgs/Odometry").encode())
+        cid = w.register_channel("/v/odom", "cdr", sid)
+        for i in range(100):
+            t_ns = 47 * 10**9 + i * 100_000_000
+            w.add_message(cid, log_time=t_ns, publish_time=t_ns, data=encode_odometry(
+                t_ns, "odom", "b", (float(i), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+        w.finish()
+    df = read_log(path)
+    assert df.attrs["start_utc_ns"] is None
+    assert any("not a UTC time" in w for w in df.attrs["warnings"])
+    assert "1970" not in run_cli("info", path).stdout

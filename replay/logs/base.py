@@ -16,6 +16,7 @@ from .adapters import ADAPTERS, PORT_RE, STARBOARD_RE, Float64Adapter
 from .table import (BOUNDS, DEFAULT_MAX_GAP_S, Recovery, Stream, clean_times, detect_heading_units, drop_nonphysical,
                     find_time_reset, merge, sha256)
 
+UTC_EPOCH_FLOOR_NS = 946_684_800 * 10**9  # 2000-01-01: earlier "UTC" starts are relative clocks
 UNITS = {"x": "m", "y": "m", "psi": "rad", "u": "m/s", "v": "m/s", "r": "rad/s", "a_p": "%", "a_s": "%",
          "lat": "deg", "lon": "deg"}
 
@@ -54,6 +55,7 @@ class TopicInfo:
     first_ns: int | None = None
     last_ns: int | None = None
     roles: list[str] = field(default_factory=list)
+    read: int | None = None  # messages actually read (count is what the index or header says)
 
     @property
     def rate_hz(self) -> float | None:
@@ -328,12 +330,17 @@ def assemble(
             cleaned.pop(a, None)
             cleaned.pop(b, None)
     df, start_ns = merge(cleaned, overrides.max_gap_s)
+    utc_ns: int | None = int(start_ns)
+    if utc_ns < UTC_EPOCH_FLOOR_NS:  # record times near 0: a clock since boot or start, not UTC
+        warnings.append(f"{label}: its clock starts at {start_ns / 1e9:.1f} s, not a UTC time (a clock since boot or "
+                        "since the start); times are relative")
+        utc_ns = None
     for w in warnings:
         log.warning("%s", w)
     df.attrs.update({
         "format": fmt,
         "sources": [{"path": str(p), "sha256": sha256(p)} for p in paths],
-        "start_utc_ns": int(start_ns),
+        "start_utc_ns": utc_ns,
         "origin": {"lat": origin[0], "lon": origin[1]} if origin else None,
         "roles": {col: src for col, src in sources.items() if not col.startswith("role:")},
         "topics": {r: t for r, t in plan.items()},

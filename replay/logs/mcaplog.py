@@ -459,6 +459,7 @@ class McapLog:
                 chans[ch.id] = ch.topic
         rec = self.scan.recovery
         pieces: dict[str, list[Stream]] = {t: [] for t in set(chans.values())}
+        self.read_counts: dict[str, int] = {}
         self._bad: dict[int, int] = {}
         n_read = 0
         for ref in self.scan.chunks:
@@ -480,7 +481,9 @@ class McapLog:
                                         wanted[chans[ch]])
                 if st is not None:
                     pieces[chans[ch]].append(st)
-                n_read += int(np.count_nonzero(sel))
+                n_sel = int(np.count_nonzero(sel))
+                n_read += n_sel
+                self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + n_sel
             del data
         for ch, lt, o, n in self.scan.loose:
             if ch in chans:
@@ -490,6 +493,7 @@ class McapLog:
                 if st is not None:
                     pieces[chans[ch]].append(st)
                 n_read += 1
+                self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + 1
         streams = {}
         for ch, topic in chans.items():
             if self._bad.get(ch):
@@ -618,6 +622,9 @@ def read_mcap(path: Path, overrides: Overrides) -> "object":
         for role, topic in plan.items():
             wanted.setdefault(topic, role)
         streams, _ = log_.read_topics(wanted)
+        for t in topics:
+            if t.name in wanted:
+                t.read = log_.read_counts.get(t.name, 0)
         metadata = {}
         if "auv_replay" in log_.scan.metadata:
             raw = log_.scan.metadata["auv_replay"]

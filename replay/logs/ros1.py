@@ -239,11 +239,14 @@ def read_ros1(paths: list[Path], overrides: Overrides):
             warnings.append(f"{mt}: its stored definition does not parse ({type(exc).__name__}); its topics are skipped")
     store.register(typs)
     streams = {}
+    rec.messages = 0  # of the topics read, as for every format
     for role, topic in plan.items():
         if topic in streams:
             continue
         mt = types[topic]
         items = sorted((x for fd in files for x in fd.raw.get(topic, [])), key=lambda x: x[0])
+        rec.messages += len(items)
+        topics[topic].read = len(items)
         msgs, log_ns, bad = [], [], 0
         for t, raw in items:
             try:

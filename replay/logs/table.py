@@ -51,7 +51,7 @@ class Recovery:
     details: list[str] = field(default_factory=list)
 
     def summary(self, span_s: float | None) -> str:
-        parts = [f"recovered {self.messages} messages"]
+        parts = [f"recovered {self.messages} messages of the topics read"]
         if span_s is not None:
             parts.append(f"spanning {span_s:.1f} s")
         if self.dropped_chunks:
