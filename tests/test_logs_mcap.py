@@ -717,3 +717,34 @@ def test_record_times_near_zero_are_not_called_utc(tmp_path):
     assert df.attrs["start_utc_ns"] is None
     assert any("not a UTC time" in w for w in df.attrs["warnings"])
     assert "1970" not in run_cli("info", path).stdout
+
+
+@pytest.mark.parametrize("compression", ["none", "zstd", "lz4"])
+def test_every_writer_option_combination_reads_in_full(tmp_path, compression):
+    """mcap's own Writer under every combination of its options (chunking, what the summary
+    repeats, offsets, statistics, indexes): every message read, every time."""
+    import itertools
+
+    from mcap.writer import CompressionType, IndexType, Writer
+
+    comp = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+    n = 120
+    combos = list(itertools.product([True, False], repeat=5)) + [None]
+    for k, combo in enumerate(combos):
+        opts = dict(zip(("use_chunking", "repeat_schemas", "repeat_channels", "use_summary_offsets", "use_statistics"),
+                        combo or (True,) * 5))
+        index = IndexType.NONE if combo is None else IndexType.ALL
+        path = tmp_path / f"w{k}.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f, chunk_size=2048, compression=comp, index_types=index, **opts)
+            w.start("ros2", "test")
+            sid = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", definition("nav_msgs/Odometry").encode())
+            cid = w.register_channel("/v/odom", "cdr", sid)
+            for i in range(n):
+                t_ns = START_NS + i * 100_000_000
+                w.add_message(cid, log_time=t_ns, publish_time=t_ns, data=encode_odometry(
+                    t_ns, "odom", "b", (0.0, float(i), 0.0), (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            w.finish()
+        res = open_log(path)
+        assert len(res.table) == n and not res.recovery.damaged, (opts, index)
+        assert np.allclose(res.table.x, np.arange(n)), (opts, index)
