@@ -156,6 +156,7 @@ def assemble(
     label: str = "",
     seen: str = "",
     warn_empty: bool = True,
+    clock_utc: bool = True,
 ) -> pd.DataFrame:
     """Canonical table from decoded streams; `plan` says which stream feeds which role."""
     warnings = list(warnings or [])
@@ -330,8 +331,8 @@ def assemble(
             cleaned.pop(a, None)
             cleaned.pop(b, None)
     df, start_ns = merge(cleaned, overrides.max_gap_s)
-    utc_ns: int | None = int(start_ns)
-    if utc_ns < UTC_EPOCH_FLOOR_NS:  # record times near 0: a clock since boot or start, not UTC
+    utc_ns: int | None = int(start_ns) if clock_utc else None  # a CSV of relative times knows it
+    if utc_ns is not None and utc_ns < UTC_EPOCH_FLOOR_NS:  # record times near 0: a clock since boot, not UTC
         warnings.append(f"{label}: its clock starts at {start_ns / 1e9:.1f} s, not a UTC time (a clock since boot or "
                         "since the start); times are relative")
         utc_ns = None

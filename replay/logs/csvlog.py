@@ -308,7 +308,8 @@ def read_csv(path: Path, overrides: Overrides):
     if t_ns.size == 0:
         raise BadInputError(f"{label}: no row with a readable time")
     out = assemble([path], "csv", streams, plan, overrides, warnings=warnings, label=label,
-                   heading_units_default=heading_units_default, seen=f"columns: {found_list}", warn_empty=False)
+                   heading_units_default=heading_units_default, seen=f"columns: {found_list}", warn_empty=False,
+                   clock_utc=absolute)
     out.attrs["time_units"] = t_units
     if not absolute:
         out.attrs["start_utc_ns"] = None
