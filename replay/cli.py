@@ -660,7 +660,8 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
 
     with atomic_path(rrd_path) as tmp:
         try:
-            rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res)
+            rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res,
+                                 name=Path(log_paths[0]).resolve().name)
             render(res, rec)
             close_recording(rec)  # the footer is written here: the file is whole only now
         except RuntimeError as exc:  # the SDK's file writer failed (a full disk, an I/O error)

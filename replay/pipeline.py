@@ -213,7 +213,10 @@ def parse_what_if(text: str) -> dict:
     return spec
 
 
-PALETTE = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (204, 121, 167), (213, 94, 0), (240, 228, 66)]
+# Okabe-Ito colours of mid luminance: each readable on a white and on a black background
+# (the viewer's light and dark themes); one colour per run everywhere.
+LOGGED_COLOR = (0, 114, 178)
+PALETTE = [(230, 159, 0), (0, 158, 115), (204, 121, 167), (213, 94, 0), (148, 103, 189), (86, 180, 233)]
 
 
 def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at: float | None = None,
@@ -334,9 +337,9 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
 
     progress("re-simulating the homing: closed loop, open loop and what-ifs")
     law = HomingLaw(levels.a0, levels.da, dpsi_hat, target_ned)
-    predicted = run("predicted (closed loop)", law, current, PALETTE[0])
+    predicted = run("predicted", law, current, PALETTE[0])
     cmd_t = t[post] - fault_at - delay
-    open_loop = run("predicted (logged commands)", CommandLaw(cmd_t, np.nan_to_num(a_p[post]), np.nan_to_num(a_s[post])),
+    open_loop = run("open loop", CommandLaw(cmd_t, np.nan_to_num(a_p[post]), np.nan_to_num(a_s[post])),
                     current, PALETTE[1], rate=None)
     specs = [dict(s) for s in (what_ifs or [])]
     # the model's own Δψ is always tried, unless a given what-if already is that run
@@ -353,7 +356,7 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
         cur = tuple(spec["current"]) if "current" in spec else current
         label = spec.get("auto") and f"what if Δψ̂ = {spec['dpsi']:.1f}° ({spec['auto']})" or "what if " + ", ".join(
             f"{k}={v}" for k, v in spec.items())
-        what_if_runs.append(run(label, wl, cur, PALETTE[(2 + k) % len(PALETTE)]))
+        what_if_runs.append(run(label, wl, cur, PALETTE[2 + k % (len(PALETTE) - 2)]))
         spec.pop("auto", None)
 
     # The log from the fault on, on the same clock.
@@ -364,7 +367,7 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
             logged_tab[c] = df[c].to_numpy()[post]
     sw_log = logged_switches(lt, a_p[post])
     logged = Run("logged", logged_tab, run_metrics(lt, x[post], y[post], a_p[post], target_ned, radius, sw_log, smooth_dt=dt),
-                 sw_log, (250, 250, 250))
+                 sw_log, LOGGED_COLOR)
     # Position error of the closed-loop prediction.
     px = np.interp(lt, predicted.table.t, predicted.table.x)
     py = np.interp(lt, predicted.table.t, predicted.table.y)
@@ -375,7 +378,7 @@ def replay(df: pd.DataFrame, *, target_ned: tuple[float, float] | None, fault_at
 
     explanations = explain(current, current_ci, fit_res, dpsi_hat, dpsi_se, model_dpsi, levels, controller_rate, logged,
                            predicted, what_if_runs, params)
-    phases = [(0.0, f"fault: starboard thruster lost ({fault_source}); homing on port at a0 = {levels.a0:g} ± {levels.da:g} %")]
+    phases = [(0.0, f"fault: starboard lost; homing a0 = {levels.a0:g} ± {levels.da:g} %")]
     if logged.metrics.time_to_radius_s is not None:
         phases.append((logged.metrics.time_to_radius_s, f"within {radius:g} m of the target"))
     if logged.metrics.last_switch_s is not None:

@@ -26,41 +26,161 @@ def _indexes(rr, t_since: np.ndarray, start_utc_ns: int | None):
     return idx
 
 
+TARGET_COLOR = (220, 38, 127)
+FAULT_COLOR = (213, 94, 0)
+CURRENT_COLOR = (86, 180, 233)
+GRID_COLOR = (128, 128, 128, 70)
+FIX_COLOR = (128, 128, 128, 110)
+SMOOTH_S = 5.0  # the logged line: a centred 5 s moving average of the fixes; the fixes themselves are dots
+CURRENT_SCALE = 500.0  # map metres per m/s of current: 1 cm/s is a 5 m arrow
+SERIES = (("distance", "distance to target [m]"), ("psi", "heading ψ [°, 0-360 from North]"), ("commands", "commands a_p, a_s [%]"),
+          ("r", "yaw rate r [°/s]"), ("u", "surge u [m/s]"), ("v", "sway v [m/s]"),
+          ("position_error", "position error, logged − predicted [m]"))
+
+
+def _runs(res):
+    return [("logged", res.logged), ("predicted", res.predicted), ("open_loop", res.open_loop)] + \
+        [(f"what_if/{k}", run) for k, run in enumerate(res.what_if)]
+
+
+def _bounds(res):
+    """The map's opening frame: every path, the target, the fault and the current arrow, with
+    a margin, as (x_range, y_range) in the logged (E, -N) coordinates."""
+    xs, ys = [], []
+    for _, run in _runs(res):
+        ok = np.isfinite(run.table.x.to_numpy()) & np.isfinite(run.table.y.to_numpy())
+        xs.append(run.table.y.to_numpy()[ok])
+        ys.append(-run.table.x.to_numpy()[ok])
+    pre = _pre_fault(res)
+    if pre is not None:
+        xs.append(pre[2])
+        ys.append(-pre[1])
+    xs.append(np.array([res.target["e"] - res.radius_m, res.target["e"] + res.radius_m]))
+    ys.append(np.array([-res.target["n"] - res.radius_m, -res.target["n"] + res.radius_m]))
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    span = max(float(np.ptp(x)), float(np.ptp(y)), 10.0)
+    m = 0.12 * span
+    return (float(x.min() - m), float(x.max() + m)), (float(y.min() - m), float(y.max() + m))
+
+
 def blueprint(res):
     import rerun.blueprint as rrb
 
-    series = []
-    for q in ("u", "v", "r", "a_p", "a_s", "distance"):
-        series.append(rrb.TimeSeriesView(origin=f"series/{q}", name=q))
+    x_range, y_range = _bounds(res)
+    whole = rrb.VisibleTimeRange(SINCE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    pre = _pre_fault(res)
+    t_first = float(pre[0][0]) if pre is not None else 0.0
+    t_last = float(res.logged.table.t.iloc[-1])
+    span = rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=t_first),
+                         end=rrb.TimeRangeBoundary.absolute(seconds=t_last))  # open on the whole log
+    no_dvl = not {"u", "v"} <= set(res.logged.table.columns)
+    views = []
+    for key, title in SERIES:
+        if key in ("u", "v") and no_dvl:
+            title += " (not logged: no DVL; predicted only)"
+        views.append(rrb.TimeSeriesView(origin=f"series/{key}", name=title, time_ranges=[whole],
+                                        axis_x=rrb.TimeAxis(view_range=span),
+                                        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop,
+                                                                   visible=key == "distance")))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(rrb.Spatial2DView(origin="map", name="map (East right, North up)"),
-                         rrb.TextLogView(origin="phases", name="phases"), row_shares=[4, 1]),
-            rrb.Vertical(*series, rrb.TimeSeriesView(origin="series/position_error", name="position error")),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="map", name="map: x East, y −North [m] (North up)",
+                                  visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=y_range)),
+                rrb.Horizontal(rrb.TextDocumentView(origin="explanations", name="what happened"),
+                               rrb.TextLogView(origin="phases", name="phases"), column_shares=[3, 2]),
+                row_shares=[3, 1]),
+            rrb.Vertical(*views, row_shares=[3, 2, 2, 2, 1, 1, 2]),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline=SINCE),
-        collapse_panels=False,
+        rrb.TimePanel(timeline=SINCE, state="collapsed"),
+        collapse_panels=True,
     )
 
 
-def _path(rec, rr, entity, run, start_ns, radius_px=0.15):
+def _pre_fault(res):
+    """(t since fault, x, y, psi, a_p, a_s) of the log before the fault, or None."""
+    df = getattr(res, "log_table", None)
+    if df is None or not len(df):
+        return None
+    t = df.t.to_numpy() - res.fault_s
+    pre = t < 0
+    if not pre.any():
+        return None
+    col = lambda c: df[c].to_numpy(float)[pre] if c in df.columns else np.full(int(pre.sum()), np.nan)  # noqa: E731
+    return t[pre], col("x"), col("y"), col("psi"), col("a_p"), col("a_s")
+
+
+def _compass(psi):
+    """Heading in degrees as a compass reads it, [0, 360)."""
+    return np.degrees(psi) % 360.0
+
+
+def _smooth(t, v, window_s):
+    ok = np.isfinite(v)
+    if ok.sum() < 3:
+        return v
+    dt = float(np.median(np.diff(t[ok])))
+    k = max(1, int(round(window_s / max(dt, 1e-3))) | 1)
+    vv = np.interp(t, t[ok], v[ok])
+    pad = np.pad(vv, k // 2, mode="edge")
+    return np.convolve(pad, np.ones(k) / k, mode="valid")[: t.size]
+
+
+def _grid(rec, rr, res):
+    """A faint metre grid, labelled, and a north arrow: the map's scale."""
+    (x0, x1), (y0, y1) = _bounds(res)
+    span = max(x1 - x0, y1 - y0)
+    step = 10.0 if span <= 150 else 50.0 if span <= 600 else 100.0 if span <= 1500 else 500.0
+    lines, anchors, labels = [], [], []
+    for e in np.arange(math.ceil(x0 / step) * step, x1, step):
+        lines.append([[e, y0], [e, y1]])
+        anchors.append([e, y1])
+        labels.append(f"E {e:+.0f} m")
+    for ny in np.arange(math.ceil(y0 / step) * step, y1, step):
+        lines.append([[x0, ny], [x1, ny]])
+        anchors.append([x0, ny])
+        labels.append(f"N {-ny:+.0f} m")
+    rec.log("map/grid/lines", rr.LineStrips2D(lines, colors=[GRID_COLOR], radii=[0.02 * step / 10]), static=True)
+    rec.log("map/grid/labels", rr.Points2D(anchors, radii=[0.0], colors=[GRID_COLOR], labels=labels,
+                                           show_labels=True), static=True)
+    size = 0.08 * span
+    rec.log("map/north", rr.Arrows2D(origins=[[x0 + size, y0 + 2.2 * size]], vectors=[[0.0, -size]],
+                                     colors=[(128, 128, 128)], radii=[0.01 * span], labels=["N"], show_labels=True),
+            static=True)
+    return step
+
+
+def _path(rec, rr, entity, run, start_ns, k, smooth=False):
     tab = run.table
-    ok = np.isfinite(tab.x.to_numpy()) & np.isfinite(tab.y.to_numpy())
-    xy = _en(tab.x.to_numpy()[ok], tab.y.to_numpy()[ok])
-    rec.log(f"{entity}/path", rr.LineStrips2D([xy], colors=[run.color], radii=[0.05], labels=[run.label]), static=True)
-    rec.log(f"{entity}/vehicle", rr.Points2D.from_fields(colors=[run.color], radii=[radius_px]), static=True)
-    rec.send_columns(f"{entity}/vehicle", indexes=_indexes(rr, tab.t.to_numpy()[ok], start_ns),
-                     columns=rr.Points2D.columns(positions=xy))
+    t = tab.t.to_numpy()
+    x, y = tab.x.to_numpy(float), tab.y.to_numpy(float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    if smooth:  # the logged fixes as faint dots, a smoothed line on top
+        rec.log(f"{entity}/fixes", rr.Points2D(_en(x[ok], y[ok]), colors=[FIX_COLOR], radii=[0.06]), static=True)
+        x, y = _smooth(t, x, SMOOTH_S), _smooth(t, y, SMOOTH_S)
+    xy = _en(x[ok], y[ok])
+    rec.log(f"{entity}/path", rr.LineStrips2D([xy], colors=[run.color], radii=[0.18 if smooth else 0.09]), static=True)
+    # one label per path, placed along it, away from where the runs converge on the target
+    i = int(min(len(xy) - 1, max(0, round((0.08 + 0.07 * k) * len(xy)))))
+    rec.log(f"{entity}/label", rr.Points2D(xy[i:i + 1], colors=[run.color], radii=[0.25], labels=[run.label],
+                                           show_labels=True), static=True)
+    # the vehicle now: a dot and its heading, large enough to follow while scrubbing
+    psi = np.interp(t, t[np.isfinite(tab.psi.to_numpy(float))], tab.psi.to_numpy(float)[np.isfinite(tab.psi.to_numpy(float))])
+    heading = _en(3.0 * np.cos(psi[ok]), 3.0 * np.sin(psi[ok]))
+    idx = _indexes(rr, t[ok], start_ns)
+    rec.log(f"{entity}/vehicle", rr.Points2D.from_fields(colors=[run.color], radii=[0.7]), static=True)
+    rec.send_columns(f"{entity}/vehicle", indexes=idx, columns=rr.Points2D.columns(positions=xy))
+    rec.log(f"{entity}/heading", rr.Arrows2D.from_fields(colors=[run.color], radii=[0.15]), static=True)
+    rec.send_columns(f"{entity}/heading", indexes=idx, columns=rr.Arrows2D.columns(origins=xy, vectors=heading))
     return int(ok.sum())
 
 
-def _series(rec, rr, name, key, run, values, start_ns, width=1.5):
+def _series(rec, rr, name, key, run, t, values, start_ns, width=1.5):
     ok = np.isfinite(values)
     entity = f"series/{name}/{key}"
     rec.log(entity, rr.SeriesLines(colors=[run.color], widths=[width], names=[run.label]), static=True)
-    rec.send_columns(entity, indexes=_indexes(rr, run.table.t.to_numpy()[ok], start_ns),
-                     columns=rr.Scalars.columns(scalars=values[ok]))
+    rec.send_columns(entity, indexes=_indexes(rr, t[ok], start_ns), columns=rr.Scalars.columns(scalars=values[ok]))
     return int(ok.sum())
 
 
@@ -70,80 +190,137 @@ def render(res, rec) -> dict[str, int]:
 
     rows: dict[str, int] = {}
     start_ns = res.start_utc_ns
-    runs = [("logged", res.logged), ("predicted", res.predicted), ("open_loop", res.open_loop)]
-    runs += [(f"what_if/{k}", run) for k, run in enumerate(res.what_if)]
-    for name, run in runs:
-        rows[f"map/{name}/vehicle"] = _path(rec, rr, f"map/{name}", run, start_ns)
+    if start_ns is not None:
+        rec.send_recording_start_time_nanos(int(start_ns - res.fault_s * 1e9))
+    runs = _runs(res)
+    _grid(rec, rr, res)
+    for k, (name, run) in enumerate(runs):
+        rows[f"map/{name}/vehicle"] = _path(rec, rr, f"map/{name}", run, start_ns, k, smooth=name == "logged")
+    pre = _pre_fault(res)
+    if pre is not None:  # the transit before the fault, on the same timeline (negative since_fault)
+        tp, xp, yp, psip, app, asp = pre
+        ok = np.isfinite(xp) & np.isfinite(yp)
+        sm = _en(_smooth(tp, xp, SMOOTH_S)[ok], _smooth(tp, yp, SMOOTH_S)[ok])
+        rec.log("map/logged/transit", rr.LineStrips2D([sm], colors=[res.logged.color + (150,)], radii=[0.12],
+                                                      labels=["logged, before the fault"]), static=True)
+        rec.send_columns("map/logged/vehicle", indexes=_indexes(rr, tp[ok], start_ns),
+                         columns=rr.Points2D.columns(positions=sm))
     tn, te = res.target["n"], res.target["e"]
-    rec.log("map/target", rr.Points2D(_en([tn], [te]), colors=[(255, 60, 60)], radii=[0.4], labels=["target"]),
-            static=True)
+    rec.log("map/target", rr.Points2D(_en([tn], [te]), colors=[TARGET_COLOR], radii=[0.6], labels=["target"],
+                                      show_labels=True), static=True)
     ang = np.linspace(0, 2 * math.pi, 181)
     circle = _en(tn + res.radius_m * np.cos(ang), te + res.radius_m * np.sin(ang))
-    rec.log("map/radius", rr.LineStrips2D([circle], colors=[(255, 60, 60)], radii=[0.04],
-                                          labels=[f"{res.radius_m:g} m"]), static=True)
+    rec.log("map/radius", rr.LineStrips2D([circle], colors=[TARGET_COLOR], radii=[0.06],
+                                          labels=[f"arrival radius {res.radius_m:g} m"]), static=True)
     lg = res.logged.table
     f0 = lg.iloc[0]
-    rec.log("map/fault", rr.Points2D(_en([f0.x], [f0.y]), colors=[(255, 200, 0)], radii=[0.5], labels=["fault"]),
-            static=True)
+    rec.log("map/fault", rr.Points2D(_en([f0.x], [f0.y]), colors=[FAULT_COLOR], radii=[0.9],
+                                     labels=[f"fault at {res.fault_s:.0f} s"], show_labels=True), static=True)
     sw_t = res.logged.switch_times
     if sw_t.size:
         sx = np.interp(sw_t, lg.t, lg.x)
         sy = np.interp(sw_t, lg.t, lg.y)
-        rec.log("map/switches", rr.Points2D(_en(sx, sy), colors=[(200, 200, 255)], radii=[0.12]), static=True)
+        rec.log("map/switches", rr.Points2D(_en(sx, sy), colors=[res.logged.color + (170,)], radii=[0.2]), static=True)
+        rec.log("map/switches_label", rr.Points2D(_en(sx[:1], sy[:1]), radii=[0.2], colors=[res.logged.color],
+                                                  labels=[f"logged switches ({sw_t.size})"], show_labels=True),
+                static=True)
         rows["map/switches"] = int(sw_t.size)
     cn, ce = res.current
     if math.hypot(cn, ce) > 0:
-        scale = 600.0  # m per (m/s): 1 cm/s -> 6 m arrow
-        rec.log("map/current", rr.Arrows2D(origins=_en([f0.x], [f0.y]), vectors=np.array([[ce * scale, -cn * scale]]),
-                                           colors=[(120, 200, 255)],
-                                           labels=[f"current {100 * math.hypot(cn, ce):.1f} cm/s"]), static=True)
-    d_all = {}
+        (bx0, bx1), (by0, by1) = _bounds(res)  # drawn in the map's top-right corner, like a legend
+        corner = np.array([[bx1 - 0.25 * (bx1 - bx0), by0 + 0.08 * (by1 - by0)]])
+        rec.log("map/current", rr.Arrows2D(origins=corner,
+                                           vectors=np.array([[ce * CURRENT_SCALE, -cn * CURRENT_SCALE]]),
+                                           colors=[CURRENT_COLOR], radii=[0.25],
+                                           labels=[f"current {100 * math.hypot(cn, ce):.1f} cm/s (1 cm/s = "
+                                                   f"{CURRENT_SCALE / 100:g} m)"], show_labels=True), static=True)
+    d_logged = None
     for name, run in runs:
         tab = run.table
-        for q in ("u", "v", "r", "a_p", "a_s"):
-            if q in tab.columns:
-                rows[f"series/{q}/{name}"] = _series(rec, rr, q, name, run, tab[q].to_numpy(float), start_ns)
+        t = tab.t.to_numpy()
+        width = 2.5 if name == "logged" else 1.5
+        for q, col, scale in (("u", "u", 1.0), ("v", "v", 1.0), ("r", "r", 180 / math.pi)):
+            if col in tab.columns:
+                rows[f"series/{q}/{name}"] = _series(rec, rr, q, name, run, t, tab[col].to_numpy(float) * scale,
+                                                     start_ns, width)
+        rows[f"series/psi/{name}"] = _series(rec, rr, "psi", name, run, t, _compass(tab.psi.to_numpy(float)),
+                                             start_ns, width)
+        rows[f"series/commands/{name}"] = _series(rec, rr, "commands", name, run, t, tab.a_p.to_numpy(float),
+                                                  start_ns, width)
+        a_s = tab.a_s.to_numpy(float) if "a_s" in tab.columns else None
+        if a_s is not None and np.nanmax(np.abs(a_s), initial=0) > 0:
+            rows[f"series/commands/{name}_starboard"] = _series(rec, rr, "commands", f"{name}_starboard", run, t, a_s,
+                                                                start_ns, width)
         d = np.hypot(tab.x.to_numpy() - tn, tab.y.to_numpy() - te)
-        d_all[name] = d
-        rows[f"series/distance/{name}"] = _series(rec, rr, "distance", name, run, d, start_ns)
+        if name == "logged":
+            d_logged = d
+        rows[f"series/distance/{name}"] = _series(rec, rr, "distance", name, run, t, d, start_ns, width)
+    if pre is not None:  # the log before the fault on the same plots
+        tp, xp, yp, psip, app, asp = pre
+        for q, v in (("psi", _compass(psip)), ("commands", app), ("distance", np.hypot(xp - tn, yp - te))):
+            _series(rec, rr, q, "logged_transit", res.logged, tp, v, start_ns, 2.5)
+        _series(rec, rr, "commands", "logged_transit_starboard", res.logged, tp, asp, start_ns, 2.5)
+    t_all = res.logged.table.t.to_numpy()
+    tr0 = float(pre[0][0]) if pre is not None else 0.0
+    rec.log("series/distance/radius", rr.SeriesLines(colors=[TARGET_COLOR], widths=[1.0],
+                                                     names=[f"arrival radius {res.radius_m:g} m"]), static=True)
+    rec.send_columns("series/distance/radius", indexes=_indexes(rr, np.array([tr0, float(t_all[-1])]), start_ns),
+                     columns=rr.Scalars.columns(scalars=[res.radius_m, res.radius_m]))
+    if sw_t.size:
+        rec.log("series/commands/switches", rr.SeriesPoints(colors=[res.logged.color], markers=["circle"],
+                                                            marker_sizes=[2.5], names=["logged switches"]), static=True)
+        rec.send_columns("series/commands/switches", indexes=_indexes(rr, sw_t, start_ns),
+                         columns=rr.Scalars.columns(scalars=np.interp(sw_t, lg.t, lg.a_p.to_numpy(float))))
     pe = res.position_error
-    rec.log("series/position_error/closed_loop", rr.SeriesLines(colors=[res.predicted.color], names=["|logged - predicted|"]),
-            static=True)
+    rec.log("series/position_error/closed_loop", rr.SeriesLines(colors=[res.predicted.color],
+                                                                names=["|logged − predicted|"]), static=True)
     ok = np.isfinite(pe.error_m.to_numpy())
     rec.send_columns("series/position_error/closed_loop", indexes=_indexes(rr, pe.t.to_numpy()[ok], start_ns),
                      columns=rr.Scalars.columns(scalars=pe.error_m.to_numpy()[ok]))
     rows["series/position_error/closed_loop"] = int(ok.sum())
-    # Phases: a text log, and a marker series on the distance plot.
+    # Phases: a text log, and markers on the distance plot.
     times = np.array([p[0] for p in res.phases])
     rec.send_columns("phases", indexes=_indexes(rr, times, start_ns),
                      columns=rr.TextLog.columns(text=[p[1] for p in res.phases], level=["INFO"] * len(res.phases)))
     rows["phases"] = len(res.phases)
-    marks = np.interp(times, res.logged.table.t, d_all["logged"])
-    rec.log("series/distance/phases", rr.SeriesPoints(colors=[(255, 200, 0)], markers=["diamond"], marker_sizes=[6],
+    marks = np.interp(times, res.logged.table.t, d_logged)
+    rec.log("series/distance/phases", rr.SeriesPoints(colors=[FAULT_COLOR], markers=["diamond"], marker_sizes=[6],
                                                       names=["phase"]), static=True)
     rec.send_columns("series/distance/phases", indexes=_indexes(rr, times, start_ns),
                      columns=rr.Scalars.columns(scalars=marks))
     rows["series/distance/phases"] = len(res.phases)
-    text = "\n".join(["# What happened", *[f"- {e}" for e in res.explanations]])
+    text = "\n".join(["# What happened", *[f"- {e}" for e in res.explanations],
+                      "", "Runs: " + ", ".join(run.label for _, run in runs) + "."])
     rec.log("explanations", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
     return rows
 
 
-def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | None, serve: bool, res):
+def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | None, serve: bool, res,
+                   name: str | None = None):
+    """A recording that every sink receives in full: the .rrd file and, with --spawn,
+    --connect or --serve, the live viewer too (one recording, several sinks; before, the file
+    sink replaced the live one, which showed "No data available")."""
     import rerun as rr
 
     rec = rr.RecordingStream(app_id, recording_id=None)
     bp = blueprint(res)
-    if spawn:
-        rec.spawn(default_blueprint=bp)
-    elif connect:
-        rec.connect_grpc(connect, default_blueprint=bp)
-    elif serve:
-        uri = rec.serve_grpc(default_blueprint=bp)
-        rr.serve_web_viewer(connect_to=uri, open_browser=False)
-        rec.served_uri = uri
+    sinks = []
     if rrd:
-        rec.save(rrd, default_blueprint=bp)
+        sinks.append(rr.FileSink(rrd))
+    if spawn:
+        rec.spawn(connect=False)
+        sinks.append(rr.GrpcSink("rerun+http://127.0.0.1:9876/proxy"))
+    elif connect:
+        sinks.append(rr.GrpcSink(connect))
+    elif serve:
+        server = rr.GrpcServerSink()
+        sinks.append(server)
+        rec.served_uri = server.uri
+    rec.set_sinks(*sinks, default_blueprint=bp)
+    if name:
+        rec.send_recording_name(name)
+    if serve:
+        rr.serve_web_viewer(connect_to=rec.served_uri, open_browser=False)
     return rec
 
 

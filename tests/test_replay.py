@@ -87,15 +87,19 @@ def test_the_recording_holds_every_entity_with_its_rows(replayed, incident):
 
     df = read_log(incident)
     n_after = int(np.count_nonzero(df.t >= out["fault_s"]))
-    assert rows(rrd, "/map/logged/vehicle", "Points2D:positions") == n_after
+    n_before = int(np.count_nonzero((df.t < out["fault_s"]) & np.isfinite(df.x) & np.isfinite(df.y)))
+    # the whole log is on the timeline: the transit before the fault too (negative since_fault)
+    assert rows(rrd, "/map/logged/vehicle", "Points2D:positions") == n_after + n_before
     assert rows(rrd, "/series/distance/logged", "Scalars:scalars") == n_after
+    assert rows(rrd, "/series/distance/logged_transit", "Scalars:scalars") == n_before > 0
     n_pred = rows(rrd, "/map/predicted/vehicle", "Points2D:positions")
     # the prediction is sampled at the log's rate (the log also has rows at its command switches)
     span = float(df.t.iloc[-1]) - out["fault_s"]
     assert abs(n_pred - span / float(np.median(np.diff(df.t)))) <= 2
     for entity, comp in (("/map/open_loop/vehicle", "Points2D:positions"), ("/map/what_if/0/vehicle", "Points2D:positions"),
-                         ("/series/u/predicted", "Scalars:scalars"), ("/series/a_p/logged", "Scalars:scalars"),
-                         ("/series/a_s/open_loop", "Scalars:scalars"), ("/series/position_error/closed_loop", "Scalars:scalars")):
+                         ("/series/u/predicted", "Scalars:scalars"), ("/series/commands/logged", "Scalars:scalars"),
+                         ("/series/commands/open_loop", "Scalars:scalars"), ("/series/psi/logged", "Scalars:scalars"),
+                         ("/series/position_error/closed_loop", "Scalars:scalars")):
         assert rows(rrd, entity, comp) > 0.9 * n_after, entity
     assert rows(rrd, "/map/switches", "Points2D:positions") == 1  # one static batch of all switch points
     assert rows(rrd, "/map/target", "Points2D:positions") == 1 and rows(rrd, "/map/radius", "LineStrips2D:strips") == 1
@@ -157,3 +161,22 @@ def test_distance_travelled_from_a_noisy_log_matches_the_true_path():
                         10.0, none, smooth_dt=0.1).distance_m
     assert logged == pytest.approx(model, rel=0.05)
     assert logged == pytest.approx(true_length, rel=0.05) and model == pytest.approx(true_length, rel=0.06)
+
+
+def _luminance(rgb):
+    """WCAG relative luminance of an sRGB colour."""
+    c = [v / 255 for v in rgb[:3]]
+    c = [v / 12.92 if v <= 0.03928 else ((v + 0.055) / 1.055) ** 2.4 for v in c]
+    return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+
+
+def test_every_run_colour_reads_on_a_white_and_a_black_background():
+    """The web viewer picks its theme from the browser. Before, the logged path was
+    (250, 250, 250): a contrast of 1.04 on white."""
+    from replay.pipeline import LOGGED_COLOR, PALETTE
+    from replay.render import CURRENT_COLOR, FAULT_COLOR, TARGET_COLOR
+
+    for rgb in [LOGGED_COLOR, *PALETTE, TARGET_COLOR, FAULT_COLOR, CURRENT_COLOR]:
+        lum = _luminance(rgb)
+        assert (1.05) / (lum + 0.05) >= 2.0, (rgb, "on white")
+        assert (lum + 0.05) / 0.05 >= 3.0, (rgb, "on black")
