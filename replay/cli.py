@@ -658,24 +658,36 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
         os.environ.setdefault("RUST_LOG", "off")
     from .render import close_recording, open_recording, render, verify_rrd
 
+    import uuid
+
+    rec_id, rec_name = str(uuid.uuid4()), Path(log_paths[0]).resolve().name
     with atomic_path(rrd_path) as tmp:
         try:
-            rec = open_recording("auv-replay", str(tmp), spawn, connect, serve, res,
-                                 name=Path(log_paths[0]).resolve().name)
+            rec = open_recording("auv-replay", str(tmp), False, None, False, res, name=rec_name, recording_id=rec_id)
             render(res, rec)
             close_recording(rec)  # the footer is written here: the file is whole only now
         except RuntimeError as exc:  # the SDK's file writer failed (a full disk, an I/O error)
             verify_rrd(tmp, rrd_path, f"the SDK's file writer stopped: {exc}")
             raise
         verify_rrd(tmp, rrd_path)
+    live = None
+    if spawn or connect or serve:  # the same recording to the live viewer, on a stream of its own
+        live = open_recording("auv-replay", None, spawn, connect, serve, res, name=rec_name, recording_id=rec_id)
+        render(res, live)
+        live.flush()
     progress("done")
     if serve:
-        click.echo("auv-replay: serving the web viewer on http://localhost:9090 (Ctrl-C to stop)", err=True)
+        from urllib.parse import quote
+
+        click.echo(f"auv-replay: serving this recording: open http://127.0.0.1:9090/?url={quote(live.served_uri, safe='')} "
+                   "(Ctrl-C to stop)", err=True)
         try:
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
+    if live is not None:
+        close_recording(live)
     if as_json:
         out = res.to_json()
         out["rrd"] = str(rrd_path)

@@ -296,31 +296,26 @@ def render(res, rec) -> dict[str, int]:
 
 
 def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | None, serve: bool, res,
-                   name: str | None = None):
-    """A recording that every sink receives in full: the .rrd file and, with --spawn,
-    --connect or --serve, the live viewer too (one recording, several sinks; before, the file
-    sink replaced the live one, which showed "No data available")."""
+                   name: str | None = None, recording_id: str | None = None):
+    """A recording stream to one sink: the .rrd file (`rrd`), or a live viewer (--spawn,
+    --connect, --serve). The file and the live viewer each get a stream of their own under one
+    recording id, so the file is closed and verified while the live one goes on serving
+    (before, the file sink replaced the live one, which showed "No data available")."""
     import rerun as rr
 
-    rec = rr.RecordingStream(app_id, recording_id=None)
+    rec = rr.RecordingStream(app_id, recording_id=recording_id)
     bp = blueprint(res)
-    sinks = []
     if rrd:
-        sinks.append(rr.FileSink(rrd))
-    if spawn:
-        rec.spawn(connect=False)
-        sinks.append(rr.GrpcSink("rerun+http://127.0.0.1:9876/proxy"))
+        rec.set_sinks(rr.FileSink(rrd), default_blueprint=bp)
+    elif spawn:
+        rec.spawn(default_blueprint=bp)
     elif connect:
-        sinks.append(rr.GrpcSink(connect))
+        rec.connect_grpc(connect, default_blueprint=bp)
     elif serve:
-        server = rr.GrpcServerSink()
-        sinks.append(server)
-        rec.served_uri = server.uri
-    rec.set_sinks(*sinks, default_blueprint=bp)
+        rec.served_uri = rec.serve_grpc(default_blueprint=bp)
+        rr.serve_web_viewer(connect_to=rec.served_uri, open_browser=False)
     if name:
         rec.send_recording_name(name)
-    if serve:
-        rr.serve_web_viewer(connect_to=rec.served_uri, open_browser=False)
     return rec
 
 
