@@ -769,6 +769,13 @@ def _check_url(url: str) -> None:
         port = None
     if u.scheme not in ("rerun+http", "rerun+https", "rerun", "http", "https") or not u.hostname or port is None:
         raise BadInputError(f"--connect {url!r}: expected a viewer's URL like rerun+http://127.0.0.1:9876/proxy")
+    import socket
+
+    try:  # before any work: the SDK only logs a refused connection, 12 s later, and exits 0
+        socket.create_connection((u.hostname, port), timeout=3.0).close()
+    except OSError as exc:
+        raise BadInputError(f"--connect {url}: no viewer is listening at {u.hostname}:{port} ({exc.strerror or exc}); "
+                            "start one with `rerun`, or use --spawn") from None
 
 
 class Terminated(BaseException):

@@ -9,6 +9,8 @@ from rerun.chunk import RrdReader
 
 from tests.conftest import run_cli
 
+SAMPLES = __import__("pathlib").Path(__file__).resolve().parent.parent / "sample_logs"
+
 CURRENT_E = 0.02
 ONBOARD_DPSI = -90.0
 
@@ -180,3 +182,60 @@ def test_every_run_colour_reads_on_a_white_and_a_black_background():
         lum = _luminance(rgb)
         assert (1.05) / (lum + 0.05) >= 2.0, (rgb, "on white")
         assert (lum + 0.05) / 0.05 >= 3.0, (rgb, "on black")
+
+
+def test_a_live_viewer_receives_what_the_file_holds(tmp_path):
+    """A real gRPC server (the bundled `rerun`, saving what it receives) on a free loopback
+    port; `replay --connect` to it. Before: the live sink got a 1.1 KiB recording with no
+    timeline ("No data available")."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+    import warnings
+    from pathlib import Path
+
+    from rerun.error_utils import RerunWarning
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    live = tmp_path / "live.rrd"
+    rerun = Path(sys.executable).parent / "rerun"
+    srv = subprocess.Popen([str(rerun), "--port", str(port), "--bind", "127.0.0.1", "--save", str(live)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        for _ in range(100):  # until it listens
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        res = run_cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", tmp_path / "file.rrd",
+                      "--connect", f"rerun+http://127.0.0.1:{port}/proxy")
+        assert res.returncode == 0, res.stderr
+        time.sleep(2.0)
+    finally:
+        srv.send_signal(signal.SIGINT)
+        srv.wait(timeout=30)
+    assert live.exists() and live.stat().st_size > 1_000_000
+    for entity, comp in (("/map/logged/vehicle", "Points2D:positions"), ("/map/predicted/vehicle", "Points2D:positions"),
+                         ("/series/distance/logged", "Scalars:scalars"), ("/series/psi/predicted", "Scalars:scalars"),
+                         ("/explanations", "TextDocument:text"), ("/phases", "TextLog:text")):
+        n_file = rows(tmp_path / "file.rrd", entity, comp)
+        with warnings.catch_warnings():  # the server's own file, stopped by Ctrl-C, has no footer
+            warnings.simplefilter("ignore", RerunWarning)
+            n_live = rows(live, entity, comp)
+        assert n_file > 0 and n_live == n_file, entity
+    assert not os.path.exists(tmp_path / "live.rrd.part")
+
+
+def test_connecting_to_nothing_is_one_line_before_the_work(tmp_path):
+    """Before: exit 0 after 12 s, with three raw SDK lines."""
+    res = run_cli("replay", SAMPLES / "incident.mcap", "--rrd", tmp_path / "x.rrd", "--connect",
+                  "rerun+http://127.0.0.1:1/proxy")
+    assert res.returncode == 2 and "no viewer is listening" in res.stderr
+    assert "ingesting" not in res.stderr and not (tmp_path / "x.rrd").exists()
