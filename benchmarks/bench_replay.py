@@ -47,7 +47,7 @@ def main() -> None:
         stages["fit (and controller inference)"] = sim_start - fit_start + fit_start
         stages["simulate + compare"] = total_pipeline - sim_start
         t2 = time.perf_counter()
-        rec = open_recording("bench", str(Path(d) / "out.rrd"), False, None, False, res)
+        rec = open_recording("bench", str(Path(d) / "out.rrd"), False, None, res)
         render(res, rec)
         close_recording(rec)
         stages["render"] = time.perf_counter() - t2

@@ -50,6 +50,9 @@ class Calibration:
     switch_source: str
     window: tuple[float, float]
     warnings: list[str] = field(default_factory=list)
+    # what a report draws: every up-switch time, the index of the first settled one, the
+    # per-period centroids (t, x, y) and the measured drift (before any current is taken out)
+    detail: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_json(self) -> dict:
         deg = math.degrees
@@ -247,4 +250,6 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         switch_source=sw.source,
         window=(float(t[0]), float(t[-1])),
         warnings=warnings + ([] if span > 0 else ["degenerate period timing"]),
+        detail={"up": np.asarray(up, float), "first": int(first), "centroid_t": cent.mid, "centroid_x": cent.x,
+                "centroid_y": cent.y, "drift": (fx.slope, fy.slope)},
     )

@@ -416,9 +416,12 @@ def _estimate(fn, *args, **kwargs):
 @click.option("--to", "t_to", type=Num(-1e9, 1e9, unit="s"), default=None, help="End of the window [s from log start].")
 @click.option("--axis", "axis_deg", type=Num(-360, 360, unit="deg"), default=None,
               help="The switching axis σ [deg] if known (0 for law 11); inferred from the switches otherwise.")
+@click.option("--report", "report", default=None, type=click.Path(dir_okay=False), metavar="FILE.html|FILE.pdf",
+              help="Also write a report: the spiral, its centroids and drift line, Δψ, V_f, T, the axis, the "
+                   "transient; one self-contained HTML file (no external requests) or a PDF.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, t_from, t_to, axis_deg,
-              as_json):
+              report, as_json):
     """Δψ and V_f (95 % CI) from a recorded spiral under law (11) or (22): the Δψ to load onboard."""
     check_inputs(log_paths)
     from estimators.calibrate import calibrate as run_calibration
@@ -426,6 +429,8 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
     from .errors import InsufficientDataError
     from .logs import open_log
 
+    if report is not None:
+        check_output(report, REPORT_FORMATS, "--report", inputs=log_paths)
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res = open_log(list(log_paths), ov)
     if t_from is not None and t_to is not None and t_to <= t_from:
@@ -443,8 +448,13 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
                     "transient_end_s", "a0", "da", "switch_axis_deg")
             click.echo(dumps({**{k: None for k in keys}, "current": partial.get("current"), "warnings": [str(exc)]}))
         raise
+    if report is not None:
+        write_report_file(report, "calibrate", cal, log_paths, res)
     if as_json:
-        click.echo(dumps(cal.to_json()))
+        out = cal.to_json()
+        if report is not None:
+            out["report"] = str(report)
+        click.echo(dumps(out))
         return
     j = cal.to_json()
     lines = [
@@ -462,6 +472,8 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
         lines.append(f"current {100 * cal.current.n:.2f} N, {100 * cal.current.e:.2f} E cm/s (from {cal.current.turns} turns)")
     for w in cal.warnings:
         lines.append(f"note: {w}")
+    if report is not None:
+        lines.append(f"wrote {report}")
     click.echo("\n".join(lines))
 
 
@@ -545,12 +557,21 @@ def fit(log_paths, topics, columns, heading_units, time_units, origin, utm_zone,
 @click.option("--rrd", default=None, type=click.Path(dir_okay=False), help="Rerun recording to write (default LOG.rrd).")
 @click.option("--spawn", is_flag=True, help="Open a Rerun viewer.")
 @click.option("--connect", default=None, metavar="URL", help="Stream to a running viewer (rerun+http://...).")
-@click.option("--serve", is_flag=True, help="Serve a web viewer on localhost.")
+@click.option("--serve", is_flag=True,
+              help="Serve the recording to web browsers (the bundled `rerun` server: gRPC and a web viewer) until Ctrl-C.")
+@click.option("--bind", default="127.0.0.1", show_default=True, metavar="ADDR",
+              help="Address --serve listens on; 0.0.0.0 (or ::) lets other machines open it.")
+@click.option("--grpc-port", type=Num(1, 65535, integer=True), default=9876, show_default=True, help="--serve's gRPC port.")
+@click.option("--web-port", type=Num(1, 65535, integer=True), default=9090, show_default=True, help="--serve's web viewer port.")
+@click.option("--report", "report", default=None, type=click.Path(dir_okay=False), metavar="FILE.html|FILE.pdf",
+              help="Also write a report for the incident ticket: the summary, the explanations, the map, distance "
+                   "and heading over time, the model and the log's provenance (SHA-256, UTC span); one "
+                   "self-contained HTML file (no external requests) or a PDF.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.pass_context
 def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, target_ll, target_ned,
            fault_at, model_file, vehicle_name, radius, what_ifs, controller_rate, current_opt, rmse_periods, rrd, spawn,
-           connect, serve, as_json):
+           connect, serve, bind, grpc_port, web_port, report, as_json):
     """Replay an incident: what the vehicle did against what the model predicts, and why."""
     import time
 
@@ -575,6 +596,10 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     specs = [parse_what_if(w) for w in what_ifs]
     if connect is not None:
         _check_url(connect)
+    if sum(map(bool, (spawn, connect, serve))) > 1:
+        raise BadInputError("--spawn, --connect and --serve: give one of them")
+    if serve:
+        _check_ports(bind, (int(grpc_port), int(web_port)))
     params, file_current, source = None, None, "fit"
     if model_file:
         params, file_current = load_model(model_file, "--model")
@@ -607,6 +632,8 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     else:
         rrd_path = first.parent / (first.resolve().name + ".rrd")
     check_output(rrd_path, (".rrd",), "--rrd", inputs=log_paths)
+    if report is not None:
+        check_output(report, REPORT_FORMATS, "--report", inputs=log_paths)
     progress(f"ingesting {', '.join(log_paths)}")
     ov = make_overrides(topics, columns, heading_units, time_units, origin, utm_zone, max_gap)
     res_log = open_log(list(log_paths), ov)
@@ -663,34 +690,31 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     rec_id, rec_name = str(uuid.uuid4()), Path(log_paths[0]).resolve().name
     with atomic_path(rrd_path) as tmp:
         try:
-            rec = open_recording("auv-replay", str(tmp), False, None, False, res, name=rec_name, recording_id=rec_id)
+            rec = open_recording("auv-replay", str(tmp), False, None, res, name=rec_name, recording_id=rec_id)
             render(res, rec)
             close_recording(rec)  # the footer is written here: the file is whole only now
         except RuntimeError as exc:  # the SDK's file writer failed (a full disk, an I/O error)
             verify_rrd(tmp, rrd_path, f"the SDK's file writer stopped: {exc}")
             raise
         verify_rrd(tmp, rrd_path)
+    if report is not None:
+        progress(f"writing the report {report}")
+        write_report_file(report, "replay", res, log_paths, res_log)
     live = None
-    if spawn or connect or serve:  # the same recording to the live viewer, on a stream of its own
-        live = open_recording("auv-replay", None, spawn, connect, serve, res, name=rec_name, recording_id=rec_id)
+    if spawn or connect:  # the same recording to the live viewer, on a stream of its own
+        live = open_recording("auv-replay", None, spawn, connect, res, name=rec_name, recording_id=rec_id)
         render(res, live)
         live.flush()
     progress("done")
     if serve:
-        from urllib.parse import quote
-
-        click.echo(f"auv-replay: serving this recording: open http://127.0.0.1:9090/?url={quote(live.served_uri, safe='')} "
-                   "(Ctrl-C to stop)", err=True)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+        _serve(rrd_path, bind, int(grpc_port), int(web_port))
     if live is not None:
         close_recording(live)
     if as_json:
         out = res.to_json()
         out["rrd"] = str(rrd_path)
+        if report is not None:
+            out["report"] = str(report)
         click.echo(dumps(out))
         return
     lg, pr, ol = res.logged.metrics, res.predicted.metrics, res.open_loop.metrics
@@ -718,7 +742,118 @@ def replay(ctx, log_paths, topics, columns, heading_units, time_units, origin, u
     for w in res.warnings:
         lines.append(f"note: {w}")
     lines.append(f"wrote {rrd_path} (open it with: {_rerun_command()} {rrd_path})")
+    if report is not None:
+        lines.append(f"wrote {report}")
     click.echo("\n".join(lines))
+
+
+REPORT_FORMATS = (".html", ".htm", ".pdf")
+
+
+def write_report_file(report: str, kind: str, result, log_paths, log_result) -> None:
+    """The report, complete under its name or absent."""
+    import shlex
+
+    from .io_util import atomic_path
+    from .report import provenance, write_report
+
+    prov = provenance(log_paths, log_result.table, log_result.fmt, shlex.join(["auv-replay", *sys.argv[1:]]))
+    with atomic_path(report) as tmp:
+        write_report(tmp, kind, result, prov, df=log_result.table, fmt=Path(report).suffix)
+
+
+def _rerun_exe() -> str | None:
+    import shutil
+
+    ours = Path(sys.executable).parent / "rerun"
+    return str(ours) if ours.exists() else shutil.which("rerun")
+
+
+def _check_ports(bind: str, ports) -> None:
+    """--serve's address and ports are free, before any work."""
+    import socket
+
+    if len(set(ports)) < len(ports):
+        raise BadInputError(f"--grpc-port and --web-port: both are {ports[0]}; give two different ports")
+    for port, opt in zip(ports, ("--grpc-port", "--web-port")):
+        fam = socket.AF_INET6 if ":" in bind else socket.AF_INET
+        try:
+            with socket.socket(fam, socket.SOCK_STREAM) as s:
+                s.bind((bind, port))
+        except OSError as exc:
+            if exc.errno == 98:  # EADDRINUSE
+                raise BadInputError(f"{opt} {port}: the port is in use on {bind}; pick another with {opt}") from None
+            raise BadInputError(f"--bind {bind}: cannot listen there ({exc.strerror or exc}); use an address of "
+                                "this machine, e.g. 127.0.0.1 or 0.0.0.0") from None
+
+
+def _serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
+    """Serve the finished recording with the bundled `rerun --serve-web` (its gRPC server and
+    web viewer) on `bind`, until Ctrl-C. The SDK's own serve_grpc listens on every interface
+    and has no address option, so it is not used."""
+    import socket
+    import subprocess
+    import time
+    from urllib.parse import quote
+
+    exe = _rerun_exe()
+    if not exe:
+        raise BadInputError("--serve: the `rerun` program is not installed beside auv-replay (pip install rerun-sdk)")
+    cmd = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port),
+           str(rrd_path)]
+    import os
+
+    import tempfile
+
+    errlog = tempfile.TemporaryFile()  # a file, not a pipe: a server that talks for hours never blocks on it
+
+    def last_error() -> str:
+        errlog.seek(0)
+        lines = errlog.read()[-4096:].decode(errors="replace").strip().splitlines()
+        return lines[-1] if lines else f"exit {proc.returncode}"
+
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog,
+                            start_new_session=True)
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    try:
+        deadline = time.monotonic() + 30.0
+        up = set()
+        while len(up) < 2:
+            if proc.poll() is not None:
+                raise BadInputError(f"--serve: the rerun server stopped ({last_error()})")
+            if time.monotonic() > deadline:
+                raise BadInputError(f"--serve: the rerun server did not listen on {bind}:{grpc_port} and "
+                                    f"{bind}:{web_port} within 30 s")
+            for port in (grpc_port, web_port):
+                try:
+                    socket.create_connection((host, port), timeout=0.2).close()
+                    up.add(port)
+                except OSError:
+                    pass
+            time.sleep(0.1)
+        shown = f"[{host}]" if ":" in host else host
+        grpc_url = f"rerun+http://{shown}:{grpc_port}/proxy"
+        click.echo(f"auv-replay: serving {rrd_path} on {bind}: open http://{shown}:{web_port}/?url="
+                   f"{quote(grpc_url, safe='')} (Ctrl-C to stop)", err=True)
+        try:
+            while proc.poll() is None:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            return
+        raise BadInputError(f"--serve: the rerun server stopped ({last_error()})")
+    finally:
+        import signal
+
+        # the `rerun` script runs the viewer binary as a child: stop the server's whole group
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        errlog.close()
 
 
 def _rerun_command() -> str:

@@ -51,7 +51,7 @@ def _bounds(res):
         ok = np.isfinite(run.table.x.to_numpy()) & np.isfinite(run.table.y.to_numpy())
         xs.append(run.table.y.to_numpy()[ok])
         ys.append(-run.table.x.to_numpy()[ok])
-    pre = _pre_fault(res)
+    pre = pre_fault(res)
     if pre is not None:
         xs.append(pre[2])
         ys.append(-pre[1])
@@ -68,25 +68,33 @@ def blueprint(res):
 
     x_range, y_range = _bounds(res)
     whole = rrb.VisibleTimeRange(SINCE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
-    pre = _pre_fault(res)
+    pre = pre_fault(res)
     t_first = float(pre[0][0]) if pre is not None else 0.0
     t_last = float(res.logged.table.t.iloc[-1])
     span = rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=t_first),
                          end=rrb.TimeRangeBoundary.absolute(seconds=t_last))  # open on the whole log
     no_dvl = not {"u", "v"} <= set(res.logged.table.columns)
+    maps = [rrb.Spatial2DView(origin="map", name="map: x East, y −North [m] (North up)",
+                              visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=y_range))]
+    geo = _geo_origin(res)
+    if geo is not None:  # the same runs on map tiles; the tiles need the network, the metric view does not
+        lat0 = geo[0]
+        span_m = max(x_range[1] - x_range[0], y_range[1] - y_range[0])
+        zoom = math.log2(156543.03 * math.cos(math.radians(lat0)) * 800 / max(span_m, 1.0))
+        maps.append(rrb.MapView(origin="geo", name="geographic map (tiles need the network)",
+                                zoom=float(min(max(zoom, 1.0), 21.0))))
     views = []
     for key, title in SERIES:
         if key in ("u", "v") and no_dvl:
             title += " (not logged: no DVL; predicted only)"
         views.append(rrb.TimeSeriesView(origin=f"series/{key}", name=title, time_ranges=[whole],
-                                        axis_x=rrb.TimeAxis(view_range=span),
+                                        axis_x=rrb.TimeAxis(view_range=span),  # LinkToGlobal drops view_range (0.46)
                                         plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop,
                                                                    visible=key == "distance")))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(origin="map", name="map: x East, y −North [m] (North up)",
-                                  visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=y_range)),
+                rrb.Tabs(*maps, active_tab=0) if len(maps) > 1 else maps[0],
                 rrb.Horizontal(rrb.TextDocumentView(origin="explanations", name="what happened"),
                                rrb.TextLogView(origin="phases", name="phases"), column_shares=[3, 2]),
                 row_shares=[3, 1]),
@@ -98,7 +106,55 @@ def blueprint(res):
     )
 
 
-def _pre_fault(res):
+def _geo_origin(res):
+    org = (getattr(res, "log_table", None) is not None and (res.log_table.attrs or {}).get("origin")) or None
+    if not org or org.get("lat") is None or org.get("lon") is None:
+        return None
+    return float(org["lat"]), float(org["lon"])
+
+
+def _latlon(org, x, y):
+    import pymap3d
+
+    lat, lon, _ = pymap3d.ned2geodetic(np.asarray(x, float), np.asarray(y, float), 0.0, org[0], org[1], 0.0)
+    return np.column_stack([lat, lon])
+
+
+def _geo(rec, rr, res, runs, start_ns) -> int:
+    """The runs as GeoLineStrings, the vehicles over time as GeoPoints, the target and the
+    fault; for Rerun's MapView. Returns the logged vehicle's rows."""
+    org = _geo_origin(res)
+    if org is None:
+        return 0
+    n = 0
+    for name, run in runs:
+        tab = run.table
+        t, x, y = tab.t.to_numpy(), tab.x.to_numpy(float), tab.y.to_numpy(float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        if name == "logged":
+            x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
+        ll = _latlon(org, x[ok], y[ok])
+        rec.log(f"geo/{name}/path", rr.GeoLineStrings(lat_lon=[ll], colors=[run.color], radii=[rr.Radius.ui_points(2.5)]),
+                static=True)
+        rec.log(f"geo/{name}/vehicle", rr.GeoPoints.from_fields(colors=[run.color], radii=[rr.Radius.ui_points(7.0)]),
+                static=True)
+        rec.send_columns(f"geo/{name}/vehicle", indexes=_indexes(rr, t[ok], start_ns),
+                         columns=rr.GeoPoints.columns(positions=ll))
+        if name == "logged":
+            n = int(ok.sum())
+    ll = _latlon(org, [res.target["n"]], [res.target["e"]])
+    rec.log("geo/target", rr.GeoPoints(lat_lon=ll, colors=[TARGET_COLOR], radii=[rr.Radius.ui_points(9.0)]), static=True)
+    ang = np.linspace(0, 2 * math.pi, 181)
+    circle = _latlon(org, res.target["n"] + res.radius_m * np.cos(ang), res.target["e"] + res.radius_m * np.sin(ang))
+    rec.log("geo/radius", rr.GeoLineStrings(lat_lon=[circle], colors=[TARGET_COLOR], radii=[rr.Radius.ui_points(1.5)]),
+            static=True)
+    f0 = res.logged.table.iloc[0]
+    rec.log("geo/fault", rr.GeoPoints(lat_lon=_latlon(org, [f0.x], [f0.y]), colors=[FAULT_COLOR],
+                                      radii=[rr.Radius.ui_points(9.0)]), static=True)
+    return n
+
+
+def pre_fault(res):
     """(t since fault, x, y, psi, a_p, a_s) of the log before the fault, or None."""
     df = getattr(res, "log_table", None)
     if df is None or not len(df):
@@ -111,12 +167,12 @@ def _pre_fault(res):
     return t[pre], col("x"), col("y"), col("psi"), col("a_p"), col("a_s")
 
 
-def _compass(psi):
+def compass_deg(psi):
     """Heading in degrees as a compass reads it, [0, 360)."""
     return np.degrees(psi) % 360.0
 
 
-def _smooth(t, v, window_s):
+def moving_average(t, v, window_s):
     ok = np.isfinite(v)
     if ok.sum() < 3:
         return v
@@ -158,7 +214,7 @@ def _path(rec, rr, entity, run, start_ns, k, smooth=False):
     ok = np.isfinite(x) & np.isfinite(y)
     if smooth:  # the logged fixes as faint dots, a smoothed line on top
         rec.log(f"{entity}/fixes", rr.Points2D(_en(x[ok], y[ok]), colors=[FIX_COLOR], radii=[0.06]), static=True)
-        x, y = _smooth(t, x, SMOOTH_S), _smooth(t, y, SMOOTH_S)
+        x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
     xy = _en(x[ok], y[ok])
     rec.log(f"{entity}/path", rr.LineStrips2D([xy], colors=[run.color], radii=[0.18 if smooth else 0.09]), static=True)
     # one label per path, placed along it, away from where the runs converge on the target
@@ -196,11 +252,12 @@ def render(res, rec) -> dict[str, int]:
     _grid(rec, rr, res)
     for k, (name, run) in enumerate(runs):
         rows[f"map/{name}/vehicle"] = _path(rec, rr, f"map/{name}", run, start_ns, k, smooth=name == "logged")
-    pre = _pre_fault(res)
+    rows["geo/logged/vehicle"] = _geo(rec, rr, res, runs, start_ns)
+    pre = pre_fault(res)
     if pre is not None:  # the transit before the fault, on the same timeline (negative since_fault)
         tp, xp, yp, psip, app, asp = pre
         ok = np.isfinite(xp) & np.isfinite(yp)
-        sm = _en(_smooth(tp, xp, SMOOTH_S)[ok], _smooth(tp, yp, SMOOTH_S)[ok])
+        sm = _en(moving_average(tp, xp, SMOOTH_S)[ok], moving_average(tp, yp, SMOOTH_S)[ok])
         rec.log("map/logged/transit", rr.LineStrips2D([sm], colors=[res.logged.color + (150,)], radii=[0.12],
                                                       labels=["logged, before the fault"]), static=True)
         rec.send_columns("map/logged/vehicle", indexes=_indexes(rr, tp[ok], start_ns),
@@ -243,7 +300,7 @@ def render(res, rec) -> dict[str, int]:
             if col in tab.columns:
                 rows[f"series/{q}/{name}"] = _series(rec, rr, q, name, run, t, tab[col].to_numpy(float) * scale,
                                                      start_ns, width)
-        rows[f"series/psi/{name}"] = _series(rec, rr, "psi", name, run, t, _compass(tab.psi.to_numpy(float)),
+        rows[f"series/psi/{name}"] = _series(rec, rr, "psi", name, run, t, compass_deg(tab.psi.to_numpy(float)),
                                              start_ns, width)
         rows[f"series/commands/{name}"] = _series(rec, rr, "commands", name, run, t, tab.a_p.to_numpy(float),
                                                   start_ns, width)
@@ -257,7 +314,7 @@ def render(res, rec) -> dict[str, int]:
         rows[f"series/distance/{name}"] = _series(rec, rr, "distance", name, run, t, d, start_ns, width)
     if pre is not None:  # the log before the fault on the same plots
         tp, xp, yp, psip, app, asp = pre
-        for q, v in (("psi", _compass(psip)), ("commands", app), ("distance", np.hypot(xp - tn, yp - te))):
+        for q, v in (("psi", compass_deg(psip)), ("commands", app), ("distance", np.hypot(xp - tn, yp - te))):
             _series(rec, rr, q, "logged_transit", res.logged, tp, v, start_ns, 2.5)
         _series(rec, rr, "commands", "logged_transit_starboard", res.logged, tp, asp, start_ns, 2.5)
     t_all = res.logged.table.t.to_numpy()
@@ -295,10 +352,10 @@ def render(res, rec) -> dict[str, int]:
     return rows
 
 
-def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | None, serve: bool, res,
+def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | None, res,
                    name: str | None = None, recording_id: str | None = None):
     """A recording stream to one sink: the .rrd file (`rrd`), or a live viewer (--spawn,
-    --connect, --serve). The file and the live viewer each get a stream of their own under one
+    --connect; --serve serves the finished file with the bundled server). The file and the live viewer each get a stream of their own under one
     recording id, so the file is closed and verified while the live one goes on serving
     (before, the file sink replaced the live one, which showed "No data available")."""
     import rerun as rr
@@ -311,9 +368,6 @@ def open_recording(app_id: str, rrd: str | None, spawn: bool, connect: str | Non
         rec.spawn(default_blueprint=bp)
     elif connect:
         rec.connect_grpc(connect, default_blueprint=bp)
-    elif serve:
-        rec.served_uri = rec.serve_grpc(default_blueprint=bp)
-        rr.serve_web_viewer(connect_to=rec.served_uri, open_browser=False)
     if name:
         rec.send_recording_name(name)
     return rec

@@ -84,3 +84,36 @@ def test_fit_without_commands_names_the_role(tmp_path):
 def test_bad_fix_option(trial):
     res = run_cli("fit", trial, "--fix", "K")
     assert res.returncode == 2 and "--fix" in res.stderr
+
+
+def test_calibrate_writes_a_report_of_the_trial(tmp_path):
+    """The report says what the JSON says: Δψ with its CI, V_f, T, the axis, the transient, and
+    draws one centroid per period used and the drift line through them."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    trial = Path(__file__).resolve().parent.parent / "sample_logs" / "trial.csv"
+    report = tmp_path / "trial.html"
+    res = run_cli("calibrate", trial, "--json", "--report", report)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["report"] == str(report)
+    page = report.read_text(encoding="utf-8")
+    assert "<script" not in page and "<link" not in page and page.count("<svg") == 2
+    text = " ".join(__import__("re").sub(r"<[^>]+>", " ", page).split())
+    lo, hi = out["delta_psi_ci_deg"]
+    assert f"Δψ = {out['delta_psi_deg']:.2f}° (95 % CI {lo:.2f} … {hi:.2f}°)" in text
+    assert f"{100 * out['v_f']:.2f} cm/s" in text and f"{out['period_s']:.2f} s" in text
+    assert f"{out['switch_axis_deg']:.2f}°" in text and f"{out['transient_end_s']:.1f} s" in text
+    assert f"period centroids ({out['cycles']})" in text
+    if out["current"] is None:  # the drift line's slope is V_f when no current is taken out
+        assert f"fitted drift, {100 * out['v_f']:.2f} cm/s" in text
+    assert hashlib.sha256(trial.read_bytes()).hexdigest() in text
+
+
+def test_calibrate_refuses_a_report_it_cannot_write(tmp_path):
+    trial = __import__("pathlib").Path(__file__).resolve().parent.parent / "sample_logs" / "trial.csv"
+    res = run_cli("calibrate", trial, "--report", tmp_path / "trial.docx")
+    assert res.returncode == 2 and "--report" in res.stderr and ".html" in res.stderr and ".pdf" in res.stderr
+    assert not (tmp_path / "trial.docx").exists()

@@ -28,7 +28,8 @@ def incident(tmp_path_factory):
 @pytest.fixture(scope="module")
 def replayed(incident):
     rrd = incident.with_suffix(".rrd")
-    res = run_cli("replay", incident, "--json", "--what-if", "current=0,0", "--rrd", rrd)
+    res = run_cli("replay", incident, "--json", "--what-if", "current=0,0", "--rrd", rrd, "--report",
+                  incident.with_suffix(".html"))
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout), rrd, res.stderr
 
@@ -239,3 +240,173 @@ def test_connecting_to_nothing_is_one_line_before_the_work(tmp_path):
                   "rerun+http://127.0.0.1:1/proxy")
     assert res.returncode == 2 and "no viewer is listening" in res.stderr
     assert "ingesting" not in res.stderr and not (tmp_path / "x.rrd").exists()
+
+
+def views(rrd):
+    """(class, origin, name) of every view in the recording's default blueprint."""
+    reader = RrdReader(str(rrd))
+    out = []
+    for c in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        p = str(c.entity_path)
+        if p.startswith("/view/") and p.count("/") == 2:
+            rb = c.to_record_batch()
+            col = lambda n: rb.column(n).to_pylist()[-1][0] if n in rb.schema.names else None  # noqa: E731
+            out.append((col("ViewBlueprint:class_identifier"), col("ViewBlueprint:space_origin"),
+                        col("ViewBlueprint:display_name")))
+    return out
+
+
+def test_the_default_view_shows_what_an_engineer_reads(replayed):
+    out, rrd, _ = replayed
+    v = views(rrd)
+    kinds = {(k, o) for k, o, _ in v}
+    assert ("TextDocument", "explanations") in kinds  # before: the explanations were in no view
+    assert ("TextLog", "phases") in kinds
+    assert ("2D", "map") in kinds and ("Map", "geo") in kinds  # the metric map, and tiles beside it
+    series = {o: n for k, o, n in v if k == "TimeSeries"}
+    assert {"series/distance", "series/psi", "series/commands", "series/r"} <= set(series)
+    assert all("[" in n for n in series.values()), series  # every plot names its unit
+    assert "not logged" in series["series/u"]  # no DVL in this log: said, not an unexplained gap
+    # the heading series: logged and predicted, in compass degrees
+    psi = rows(rrd, "/series/psi/logged", "Scalars:scalars")
+    assert psi > 0 and rows(rrd, "/series/psi/predicted", "Scalars:scalars") > 0
+
+
+def test_the_timeline_covers_the_transit_before_the_fault(replayed):
+    out, rrd, _ = replayed
+    reader = RrdReader(str(rrd))
+    t_min = min(float(np.min(c.to_record_batch().column("since_fault").to_numpy().astype("int64"))) / 1e9
+                for c in reader.stream().filter(content="/map/logged/vehicle").to_chunks() if not c.is_static)
+    assert t_min < -50.0  # the fault is at 60 s into the log: its transit is on the same timeline, negative
+
+
+def test_the_geographic_map_places_the_target_at_its_latitude_and_longitude(replayed):
+    out, rrd, _ = replayed
+    reader = RrdReader(str(rrd))
+    ch = [c for c in reader.stream().filter(content="/geo/target").to_chunks()]
+    ll = ch[0].to_record_batch().column("GeoPoints:positions").to_pylist()[0][0]
+    assert ll == pytest.approx([out["target"]["lat"], out["target"]["lon"]], abs=1e-9)
+    assert rows(rrd, "/geo/logged/vehicle", "GeoPoints:positions") == rows(rrd, "/series/distance/logged",
+                                                                          "Scalars:scalars")
+
+
+class _Refs(__import__("html.parser").parser.HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs, self.tags, self.text = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append(tag)
+        self.refs += [v for k, v in attrs if k in ("src", "href", "xlink:href", "data") and v]
+
+    def handle_data(self, data):
+        self.text.append(data)
+
+
+def test_the_html_report_is_self_contained_and_says_what_the_json_says(replayed, incident):
+    import hashlib
+
+    out, rrd, _ = replayed
+    page = incident.with_suffix(".html").read_text(encoding="utf-8")
+    p = _Refs()
+    p.feed(page)
+    assert "script" not in p.tags and "link" not in p.tags and "iframe" not in p.tags
+    assert all(r.startswith("#") for r in p.refs), p.refs  # no external request: only in-page references
+    assert "@import" not in page and "url(http" not in page
+    assert p.tags.count("svg") == 2  # the map, and distance and heading over time
+    text = " ".join(" ".join(p.text).split())
+    assert hashlib.sha256(incident.read_bytes()).hexdigest() in text
+    lg, pr = out["logged"], out["predicted"]
+    assert f"time to 10 m {lg['time_to_radius_s']:.0f} s {pr['time_to_radius_s']:.0f} s" in text
+    for e in out["explanations"]:
+        assert " ".join(e.split()) in text
+    from replay.logs import read_log
+
+    start = read_log(incident).attrs["start_utc_ns"]
+    assert np.datetime_as_string(np.datetime64(start, "ns"), unit="s") in text  # the log's UTC span
+    assert "m_u" in text and "N_rr" in text  # the model's parameters, with their uncertainty
+    assert "standard error" in text
+
+
+def test_a_pdf_report_and_the_same_bytes_on_a_second_run(incident, tmp_path):
+    a, b = tmp_path / "a" / "r.pdf", tmp_path / "b" / "r.pdf"
+    for path in (a, b):  # the same command (it is in the report), from two folders
+        path.parent.mkdir()
+        res = run_cli("replay", incident, "--vehicle", "medusa", "--rrd", "x.rrd", "--report", "r.pdf", "-q",
+                      cwd=path.parent)
+        assert res.returncode == 0, res.stderr
+        assert "wrote r.pdf" in res.stdout
+    data = a.read_bytes()
+    assert data.startswith(b"%PDF-") and data.rstrip().endswith(b"%%EOF")
+    assert data.count(b"/Type /Page\n") + data.count(b"/Type /Page ") + data.count(b"/Type /Page>") >= 3
+    assert b.read_bytes() == data  # no creation date, nothing that changes between runs
+    assert not list(tmp_path.glob("*/.*.part"))
+
+
+@pytest.mark.parametrize("name", ["report.txt", "no_such_dir/report.html"])
+def test_a_bad_report_path_is_refused_before_any_work(incident, tmp_path, name):
+    rrd = tmp_path / "x.rrd"
+    res = run_cli("replay", incident, "--vehicle", "medusa", "--rrd", rrd, "--report", tmp_path / name)
+    assert res.returncode == 2 and "--report" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in res.stderr and not rrd.exists()
+
+
+def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
+    """Before: the SDK's serve bound 0.0.0.0:9090 and its gRPC port was gone."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import urllib.request
+
+    ports = []
+    for _ in range(2):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        ports.append(s.getsockname()[1])
+        s.close()
+    rrd = tmp_path / "served.rrd"
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "replay", str(SAMPLES / "incident.mcap"), "--vehicle",
+                             "medusa", "--rrd", str(rrd), "--serve", "--grpc-port", str(ports[0]), "--web-port",
+                             str(ports[1]), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        assert "serving" in line and f"http://127.0.0.1:{ports[1]}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{ports[0]}" in line
+        listening = set()
+        with open("/proc/net/tcp") as f:
+            for row in f.read().splitlines()[1:]:
+                local, state = row.split()[1], row.split()[3]
+                if state == "0A":  # LISTEN
+                    addr, port = local.split(":")
+                    listening.add((addr, int(port, 16)))
+        for p in ports:
+            assert ("0100007F", p) in listening and ("00000000", p) not in listening  # 127.0.0.1 only
+        page = urllib.request.urlopen(f"http://127.0.0.1:{ports[1]}/", timeout=10).read()
+        assert b"<html" in page.lower()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+    for p in ports:  # the server is gone with it
+        with pytest.raises(OSError):
+            socket.create_connection(("127.0.0.1", p), timeout=1).close()
+    assert rrd.stat().st_size > 100_000
+
+
+def test_serve_on_a_port_in_use_is_one_line_before_the_work(tmp_path):
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    try:
+        res = run_cli("replay", SAMPLES / "incident.mcap", "--rrd", tmp_path / "x.rrd", "--serve", "--web-port",
+                      s.getsockname()[1])
+    finally:
+        s.close()
+    assert res.returncode == 2 and "--web-port" in res.stderr and "in use" in res.stderr
+    assert not (tmp_path / "x.rrd").exists()

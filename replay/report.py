@@ -1,0 +1,491 @@
+"""Reports to attach to a ticket: one self-contained HTML file (figures inline as SVG, styles
+inline, no script and no external request) or a PDF, for a replayed incident or a
+calibration trial. Figures are drawn with matplotlib (Agg).
+
+Same input, same output: no wall-clock time is written (the log's own UTC span is), SVG ids
+are salted with a constant and the PDF carries no creation date.
+"""
+from __future__ import annotations
+
+import hashlib
+import html
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .render import SMOOTH_S, compass_deg, moving_average, pre_fault
+
+FORMATS = (".html", ".htm", ".pdf")
+
+
+@dataclass(frozen=True)
+class Provenance:
+    files: list[tuple[str, int, str]]  # (path, bytes, SHA-256)
+    fmt: str
+    utc_start: str | None
+    utc_end: str | None
+    duration_s: float
+    rows: int
+    command: str
+    version: str
+    recovery: str | None = None
+
+
+def sha256_file(path: Path, block: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(block), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def log_files(paths) -> list[Path]:
+    """The files a log is made of: the files given, and every file inside a folder given
+    (a rosbag2 folder, a set of split bags), in name order."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        out += sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+    return out
+
+
+def provenance(paths, df, fmt: str, command: str) -> Provenance:
+    from . import __version__
+
+    files = [(str(p), p.stat().st_size, sha256_file(p)) for p in log_files(paths)]
+    start = (df.attrs or {}).get("start_utc_ns")
+    t = df.t.to_numpy(float) if len(df) else np.zeros(1)
+    dur = float(t[-1] - t[0])
+    iso = lambda ns: np.datetime_as_string(np.datetime64(int(ns), "ns"), unit="ms") + "Z"  # noqa: E731
+    rec = (df.attrs or {}).get("recovery")
+    return Provenance(files, fmt, iso(start + t[0] * 1e9) if start is not None else None,
+                      iso(start + t[-1] * 1e9) if start is not None else None, dur, len(df), command, __version__,
+                      rec if rec and "damaged" in str(rec) else None)
+
+
+# ---------------------------------------------------------------- figures
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update({"svg.hashsalt": "auv-replay", "svg.fonttype": "none", "font.size": 9,
+                         "axes.grid": True, "grid.alpha": 0.35, "axes.spines.top": False,
+                         "axes.spines.right": False, "figure.dpi": 100})
+    return plt
+
+
+HEADING_WINDOW_S = 120.0
+MAX_POINTS = 4000  # per drawn series: more is not seen at a report's size, only weighs the file
+
+
+def _thin(*arrays, n: int = MAX_POINTS):
+    """Every k-th sample so that at most `n` remain (lines are also simplified by matplotlib)."""
+    k = max(1, -(-arrays[0].size // n))
+    return [a[::k] for a in arrays]
+
+
+def _wrapped_line(deg):
+    """A 0-360 heading with a gap (NaN) where it wraps, so no line crosses the plot."""
+    out = np.asarray(deg, float).copy()
+    if out.size > 1:
+        jump = np.abs(np.diff(out)) > 180
+        out[1:][jump] = np.nan
+    return out
+
+
+def _rgb(c):
+    return tuple(v / 255 for v in c[:3])
+
+
+def _map_axes(ax):
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("East [m]")
+    ax.set_ylabel("North [m]")
+
+
+def _current_arrow(ax, n, e, se=None):
+    """The current as an arrow in the upper right corner of the axes, scaled to a fifth of the
+    axes' width, with its value in words."""
+    sp = math.hypot(n, e)
+    if sp <= 0:
+        return
+    ax.annotate("", xy=(0.9 + 0.08 * e / sp, 0.88 + 0.08 * n / sp), xytext=(0.9, 0.88), xycoords="axes fraction",
+                arrowprops={"arrowstyle": "-|>", "color": _rgb((86, 180, 233)), "lw": 2})
+    ax.text(0.9, 0.78, f"current\n{100 * sp:.1f} cm/s\ntoward {math.degrees(math.atan2(e, n)) % 360:.0f}°",
+            transform=ax.transAxes, ha="center", va="top", fontsize=8, color="0.25")
+
+
+def replay_figures(res) -> list[tuple[str, object]]:
+    """(caption, matplotlib Figure) for an incident: the map, and distance and heading over time."""
+    plt = _mpl()
+    runs = [("logged", res.logged), ("predicted", res.predicted), ("open loop", res.open_loop)] + \
+        [(r.label, r) for r in res.what_if]
+    tn, te = res.target["n"], res.target["e"]
+    figs = []
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5.4), gridspec_kw={"width_ratios": [1, 1]})
+    pre = pre_fault(res)
+    for ia, ax in enumerate(axes):
+        if pre is not None:
+            tp, xp, yp = pre[0], pre[1], pre[2]
+            ok = np.isfinite(xp) & np.isfinite(yp)
+            ax.plot(*_thin(moving_average(tp, yp, SMOOTH_S)[ok], moving_average(tp, xp, SMOOTH_S)[ok]), ls="--",
+                    lw=1.2, color=_rgb(res.logged.color), alpha=0.7, label="logged, before the fault")
+        for k, (label, run) in enumerate(runs):
+            tab = run.table
+            t, x, y = tab.t.to_numpy(float), tab.x.to_numpy(float), tab.y.to_numpy(float)
+            ok = np.isfinite(x) & np.isfinite(y)
+            if k == 0:
+                ax.plot(*_thin(y[ok], x[ok]), ".", ms=1.2, color="0.6", alpha=0.5, zorder=1, label="logged fixes")
+                x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
+                label = f"logged ({SMOOTH_S:g} s moving average)"
+            ax.plot(*_thin(y[ok], x[ok]), lw=2.0 if k == 0 else 1.1, color=_rgb(run.color), label=label,
+                    zorder=5 if k == 0 else 3)
+        ang = np.linspace(0, 2 * math.pi, 181)
+        ax.plot(te + res.radius_m * np.sin(ang), tn + res.radius_m * np.cos(ang), color=_rgb((220, 38, 127)), lw=1,
+                label=f"arrival radius {res.radius_m:g} m")
+        ax.plot([te], [tn], "+", ms=12, mew=2, color=_rgb((220, 38, 127)), label="target", zorder=7)
+        f0 = res.logged.table.iloc[0]
+        ax.plot([f0.y], [f0.x], "X", ms=9, color=_rgb((213, 94, 0)), label=f"fault at {res.fault_s:.0f} s", zorder=6)
+        _map_axes(ax)
+        if ia == 0:
+            ax.set_title("the whole log")
+            _current_arrow(ax, *res.current)
+        else:  # the homing: every run after the fault and the arrival circle
+            xs = np.concatenate([r.table.x.to_numpy(float) for _, r in runs] + [[tn - res.radius_m, tn + res.radius_m]])
+            ys = np.concatenate([r.table.y.to_numpy(float) for _, r in runs] + [[te - res.radius_m, te + res.radius_m]])
+            ok = np.isfinite(xs) & np.isfinite(ys)
+            (x0, x1), (y0, y1) = np.percentile(xs[ok], [0, 100]), np.percentile(ys[ok], [0, 100])
+            half = 0.55 * max(x1 - x0, y1 - y0, 2 * res.radius_m)
+            cx_, cy_ = (x0 + x1) / 2, (y0 + y1) / 2
+            ax.set_xlim(cy_ - half, cy_ + half)
+            ax.set_ylim(cx_ - half, cx_ + half)
+            ax.set_aspect("equal", adjustable="box")
+            ax.set_title("after the fault")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7.5, frameon=False)
+    fig.suptitle("Track: logged against the model's predictions", fontsize=10)
+    fig.tight_layout(rect=(0, 0.13, 1, 1))
+    figs.append(("The map, North up, East right, in metres of the log's frame; right, the homing enlarged. "
+                 f"The logged fixes are grey dots; the logged line is their {SMOOTH_S:g} s moving average.", fig))
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6.0))
+    pre_s = 30.0
+    head_to = HEADING_WINDOW_S
+    for k, (label, run) in enumerate(runs):
+        tab = run.table
+        t = tab.t.to_numpy(float)
+        d = np.hypot(tab.x.to_numpy(float) - tn, tab.y.to_numpy(float) - te)
+        lw = 1.8 if k == 0 else 1.0
+        a1.plot(*_thin(t, d), color=_rgb(run.color), lw=lw, label=label, zorder=5 if k == 0 else 3)
+        w = t <= head_to
+        a2.plot(t[w], _wrapped_line(compass_deg(tab.psi.to_numpy(float)[w])), color=_rgb(run.color), lw=lw,
+                zorder=5 if k == 0 else 3)
+    if pre is not None:
+        tp, xp, yp, psip = pre[:4]
+        a1.plot(*_thin(tp, np.hypot(xp - tn, yp - te)), color=_rgb(res.logged.color), lw=1.2, ls="--",
+                label="logged, before the fault")
+        w = tp >= -pre_s
+        a2.plot(tp[w], _wrapped_line(compass_deg(psip[w])), color=_rgb(res.logged.color), lw=1.2, ls="--")
+    a1.axhline(res.radius_m, color=_rgb((220, 38, 127)), lw=0.8, label=f"arrival radius {res.radius_m:g} m")
+    for ax_ in (a1, a2):
+        ax_.axvline(0.0, color=_rgb((213, 94, 0)), lw=0.8)
+    a1.set_ylabel("distance to target [m]")
+    a1.set_xlabel("time since the fault [s]")
+    a1.legend(fontsize=7.5, loc="upper right")
+    a2.set_ylabel("heading ψ [° from North]")
+    a2.set_ylim(0, 360)
+    a2.set_yticks([0, 90, 180, 270, 360])
+    a2.set_xlim(-pre_s if pre is not None else 0.0, head_to)
+    a2.set_xlabel(f"time since the fault [s] (heading: the first {head_to:.0f} s)")
+    fig.tight_layout()
+    figs.append((f"Top: distance to the target over the whole log. Bottom: the heading over the first {head_to:.0f} s "
+                 "after the fault, where logged and predicted can be told apart turn by turn. The fault is the "
+                 "vertical line at 0 s.", fig))
+    return figs
+
+
+def calibration_figures(cal, df) -> list[tuple[str, object]]:
+    """The spiral with the period centroids and the fitted drift line; the centroids over time
+    with their lines; the switching periods with the end of the transient."""
+    plt = _mpl()
+    d = cal.detail
+    t, x, y = df.t.to_numpy(float), df.x.to_numpy(float), df.y.to_numpy(float)
+    inwin = (t >= cal.window[0]) & (t <= cal.window[1]) & np.isfinite(x) & np.isfinite(y)
+    settled = inwin & (t >= cal.transient_end)
+    figs = []
+    fig, ax = plt.subplots(figsize=(7.5, 6.2))
+    ax.plot(*_thin(y[inwin & ~settled], x[inwin & ~settled]), ".", ms=1.2, color="0.7",
+            label="before the transient ended")
+    ax.plot(y[settled], x[settled], lw=0.6, color=_rgb((0, 114, 178)), label="spiral (used)")
+    ct, cx, cy = d["centroid_t"], d["centroid_x"], d["centroid_y"]
+    ax.plot(cy, cx, "o", ms=4, color=_rgb((213, 94, 0)), label=f"period centroids ({ct.size})", zorder=5)
+    vx, vy = d["drift"]
+    tm = np.array([ct[0], ct[-1]])
+    lx = cx.mean() + vx * (tm - ct.mean())
+    ly = cy.mean() + vy * (tm - ct.mean())
+    ax.plot(ly, lx, "-", lw=1.6, color="k", label=f"fitted drift, {100 * math.hypot(vx, vy):.2f} cm/s", zorder=6)
+    # the switching axis through the first centroid, and the drift's angle from it
+    L = 0.35 * max(np.ptp(x[inwin]), np.ptp(y[inwin]), 1.0)
+    ax.annotate("", xy=(cy[0] + L * math.sin(cal.axis), cx[0] + L * math.cos(cal.axis)), xytext=(cy[0], cx[0]),
+                arrowprops={"arrowstyle": "-|>", "color": _rgb((0, 158, 115)), "lw": 1.6})
+    ax.text(cy[0] + 1.05 * L * math.sin(cal.axis), cx[0] + 1.05 * L * math.cos(cal.axis),
+            f"switching axis σ = {math.degrees(cal.axis):.1f}°", color=_rgb((0, 120, 90)), fontsize=8)
+    ax.set_title(f"Δψ = {math.degrees(cal.delta_psi):.2f}° from the switching axis to the drift")
+    if cal.current is not None:
+        _current_arrow(ax, cal.current.n, cal.current.e)
+    _map_axes(ax)
+    ax.legend(loc="lower left", fontsize=7.5, framealpha=0.9)
+    fig.tight_layout()
+    figs.append(("The spiral, North up, with the centroid of each whole period and the line fitted through "
+                 "them: its direction from the switching axis is Δψ, its slope V_f (before any current is taken out).",
+                 fig))
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 5.4))
+    a1.plot(ct, cx - cx.mean(), "o", ms=3, color=_rgb((0, 114, 178)), label="centroid N − mean")
+    a1.plot(ct, cy - cy.mean(), "s", ms=3, color=_rgb((213, 94, 0)), label="centroid E − mean")
+    a1.plot(ct, vx * (ct - ct.mean()), color=_rgb((0, 114, 178)), lw=1)
+    a1.plot(ct, vy * (ct - ct.mean()), color=_rgb((213, 94, 0)), lw=1)
+    a1.set_xlabel("time [s from log start]")
+    a1.set_ylabel("position [m]")
+    a1.legend(fontsize=7.5)
+    up = d["up"]
+    per = np.diff(up)
+    k = np.arange(per.size)
+    a2.plot(up[1:], per, ".-", lw=0.6, ms=3, color="0.3")
+    a2.axvline(cal.transient_end, color=_rgb((213, 94, 0)), lw=1, label=f"transient ended at {cal.transient_end:.1f} s")
+    a2.axhline(cal.period, color=_rgb((0, 158, 115)), lw=0.8, ls="--", label=f"T = {cal.period:.2f} s")
+    if per.size and k.size:
+        med = float(np.median(per))
+        a2.set_ylim(max(0.0, min(per.min(), med * 0.9)), min(per.max(), med * 1.6) * 1.02)
+    a2.set_xlabel("time of the up-switch ending the period [s]")
+    a2.set_ylabel("switching period [s]")
+    a2.legend(fontsize=7.5)
+    fig.tight_layout()
+    figs.append(("Top: the period centroids against time, with the fitted lines (their slopes are the drift). "
+                 "Bottom: each switching period; the periods before the transient ended are not used.", fig))
+    return figs
+
+
+# ---------------------------------------------------------------- documents
+
+CSS = """body{font-family:system-ui,-apple-system,'Segoe UI',Roboto,'DejaVu Sans',sans-serif;max-width:60rem;
+margin:2rem auto;padding:0 1rem;color:#1b1b1b;line-height:1.45}h1{font-size:1.5rem;margin-bottom:.2rem}
+h2{font-size:1.15rem;border-bottom:1px solid #ccc;padding-bottom:.2rem;margin-top:2rem}
+.sub{color:#555;margin-top:0}table{border-collapse:collapse;margin:.5rem 0;font-variant-numeric:tabular-nums}
+th,td{border-bottom:1px solid #ddd;padding:.25rem .7rem;text-align:right}th:first-child,td:first-child{text-align:left}
+thead th{background:#f3f3f3}figure{margin:1rem 0}figure svg{width:100%;height:auto}figcaption{color:#555;font-size:.9rem}
+.key{font-size:1.3rem;font-weight:600}.warn{color:#8a4b00}code{font-size:.9em;word-break:break-all}
+@media print{body{margin:0;max-width:none}figure{break-inside:avoid}}"""
+
+
+def _svg(fig) -> str:
+    buf = io.StringIO()
+    fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
+    s = buf.getvalue()
+    return s[s.index("<svg"):]
+
+
+def _table(head, rows) -> str:
+    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in head)
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
+
+
+def _fmt_s(v):
+    return "never" if v is None else f"{v:.0f} s"
+
+
+def replay_sections(res, prov: Provenance) -> tuple[str, str, list]:
+    """(title, subtitle, sections); a section is (heading, [(kind, payload)]) with kind in
+    'p', 'ul', 'table' (head, rows), 'figures'."""
+    runs = [("logged", res.logged), ("predicted", res.predicted), ("open loop", res.open_loop)] + \
+        [(r.label, r) for r in res.what_if]
+    m = [r.metrics for _, r in runs]
+    rows = [
+        [f"time to {res.radius_m:g} m"] + [_fmt_s(x.time_to_radius_s) for x in m],
+        ["closest approach"] + [f"{x.closest_approach_m:.1f} m" for x in m],
+        ["final orbit radius"] + [f"{x.final_radius_m:.1f} m" for x in m],
+        ["last switch"] + [_fmt_s(x.last_switch_s) for x in m],
+        ["switches"] + [f"{x.switches}" for x in m],
+        ["distance travelled"] + [f"{x.distance_m:.0f} m" for x in m],
+    ]
+    c = res.controller
+    tgt = res.target
+    where = f"N {tgt['n']:.1f}, E {tgt['e']:.1f} m" + (f" ({tgt['lat']:.6f}, {tgt['lon']:.6f})" if tgt.get("lat") is not None else "")
+    summary = [
+        ("p", f"Fault at {res.fault_s:.1f} s from the log's start ({res.fault_source}); target {where}."),
+        ("p", f"Onboard controller: a0 = {c['a0']:g} %, Δa = {c['da']:g} %, Δψ̂ = {c['dpsi_deg']:.1f}°, "
+              f"{'continuous' if c.get('rate_hz') is None else format(c['rate_hz'], 'g') + ' Hz'}."),
+        ("table", ([""] + [label for label, _ in runs], rows)),
+        ("p", f"Position RMSE, logged against predicted, over the first {res.rmse_periods} periods: "
+              f"{res.position_rmse_m:.1f} m."),
+    ]
+    why = [("ul", list(res.explanations) or ["nothing out of the ordinary was found"])]
+    if res.warnings:
+        why.append(("p", "Notes:"))
+        why.append(("ul", list(res.warnings)))
+    model = res.model or {}
+    params = model.get("params") or {}
+    se = model.get("param_stderr") or {}
+    fixed = model.get("scale_fixed_by") or {}
+    prow = [[k, f"{v:.5g}", "fixed" if k in fixed else f"± {se[k]:.2g}"
+             if se.get(k) is not None and math.isfinite(se[k]) and se[k] > 0 else "—"] for k, v in params.items()]
+    cur = [f"Current {100 * res.current[0]:.2f} N, {100 * res.current[1]:.2f} E cm/s ({res.current_source})"]
+    if res.current_ci is not None:
+        (n0, n1), (e0, e1) = res.current_ci
+        cur.append(f"95 % CI N {100 * n0:.2f} … {100 * n1:.2f}, E {100 * e0:.2f} … {100 * e1:.2f} cm/s")
+    mod = [("p", f"Model: {res.model_description}."), ("table", (["parameter", "value", "standard error"], prow)),
+           ("p", "; ".join(cur) + ".")]
+    lc = model.get("limit_cycle")
+    if lc:
+        bits = [f"Δψ = {lc['delta_psi_deg']:.2f}°" if "delta_psi_deg" in lc else None,
+                f"V_f = {100 * lc['v_f']:.2f} cm/s" if "v_f" in lc else None,
+                f"T = {lc['period_s']:.2f} s" if "period_s" in lc else None]
+        mod.append(("p", f"The model's limit cycle at a0 = {lc.get('a0', c['a0']):g}, Δa = {lc.get('da', c['da']):g}: "
+                         + ", ".join(b for b in bits if b) + "."))
+    if model.get("nrmse"):
+        mod.append(("p", "Fit residuals (NRMSE): " + ", ".join(f"{k} {v:.3f}" for k, v in model["nrmse"].items()) + "."))
+    name = Path(prov.files[0][0]).name if prov.files else "log"
+    return (f"Incident replay: {name}", _prov_line(prov),
+            [("Summary", summary), ("What happened", why), ("Map", [("figures", 0)]),
+             ("Distance and heading", [("figures", 1)]), ("Model and its uncertainty", mod),
+             ("Provenance", _prov_items(prov))])
+
+
+def calibration_sections(cal, prov: Provenance) -> tuple[str, str, list]:
+    j = cal.to_json()
+    key = [("p", f"Δψ = {j['delta_psi_deg']:.2f}° (95 % CI {j['delta_psi_ci_deg'][0]:.2f} … "
+                 f"{j['delta_psi_ci_deg'][1]:.2f}°): the value to load onboard."),
+           ("table", (["quantity", "value", "95 % CI"], [
+               ["Δψ", f"{j['delta_psi_deg']:.2f}°", f"{j['delta_psi_ci_deg'][0]:.2f} … {j['delta_psi_ci_deg'][1]:.2f}°"],
+               ["V_f", f"{100 * cal.v_f:.2f} cm/s", f"{100 * cal.v_f_ci[0]:.2f} … {100 * cal.v_f_ci[1]:.2f} cm/s"],
+               ["period T", f"{cal.period:.2f} s", f"over {cal.cycles} whole periods"],
+               ["switching axis σ", f"{math.degrees(cal.axis):.2f}°", f"± {math.degrees(cal.axis_se):.2f}° (1 se)"],
+               ["switch delay", f"{cal.switch_delay:.3f} s" if math.isfinite(cal.switch_delay) else "axis given", ""],
+               ["transient ended", f"{cal.transient_end:.1f} s", "from log start"],
+               ["commands", f"a0 = {cal.a0 if cal.a0 is not None else '?'}, Δa = {cal.da if cal.da is not None else '?'}",
+                f"switches from the {cal.switch_source}"],
+               ["window", f"{cal.window[0]:.1f} … {cal.window[1]:.1f} s", ""],
+           ]))]
+    if cal.current is not None:
+        key.append(("p", f"Current {100 * cal.current.n:.2f} N, {100 * cal.current.e:.2f} E cm/s, from "
+                         f"{cal.current.turns} turns at a constant command, taken out of V_f and Δψ."))
+    notes = [("ul", list(cal.warnings))] if cal.warnings else [("p", "None.")]
+    name = Path(prov.files[0][0]).name if prov.files else "log"
+    return (f"Calibration trial: {name}", _prov_line(prov),
+            [("Result", key), ("Spiral", [("figures", 0)]), ("Drift and transient", [("figures", 1)]),
+             ("Notes", notes), ("Provenance", _prov_items(prov))])
+
+
+def _prov_line(prov: Provenance) -> str:
+    span = f"{prov.utc_start} – {prov.utc_end} UTC" if prov.utc_start else "no UTC clock in the log"
+    return f"{span}; {prov.duration_s:.0f} s, {prov.rows:,} rows; auv-replay {prov.version}"
+
+
+def _prov_items(prov: Provenance) -> list:
+    items = [("table", (["file", "bytes", "SHA-256"], [[p, f"{n:,}", h] for p, n, h in prov.files])),
+             ("p", f"Format {prov.fmt}; UTC span {prov.utc_start or '—'} to {prov.utc_end or '—'}; "
+                   f"{prov.duration_s:.1f} s, {prov.rows:,} rows after ingest."),
+             ("p", f"Made by auv-replay {prov.version} with: {prov.command}")]
+    if prov.recovery:
+        items.append(("p", f"The log was damaged: {prov.recovery}"))
+    return items
+
+
+def _html(title, sub, sections, figs) -> str:
+    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+           '<meta name="viewport" content="width=device-width, initial-scale=1">',
+           f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
+           f"<h1>{html.escape(title)}</h1>", f'<p class="sub">{html.escape(sub)}</p>']
+    for head, items in sections:
+        out.append(f"<h2>{html.escape(head)}</h2>")
+        for kind, payload in items:
+            if kind == "p":
+                out.append(f"<p>{html.escape(payload)}</p>")
+            elif kind == "ul":
+                out.append("<ul>" + "".join(f"<li>{html.escape(x)}</li>" for x in payload) + "</ul>")
+            elif kind == "table":
+                out.append(_table(*payload))
+            elif kind == "figures":
+                caption, fig = figs[payload]
+                out.append(f"<figure>{_svg(fig)}<figcaption>{html.escape(caption)}</figcaption></figure>")
+    out.append("</body></html>\n")
+    return "\n".join(out)
+
+
+def _pdf(path, title, sub, sections, figs) -> None:
+    """A4 pages: the text sections laid out as lines, then one figure per page."""
+    import textwrap
+
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    plt = _mpl()
+    lines: list[tuple[str, str]] = [("title", title), ("sub", sub)]
+    for head, items in sections:
+        if all(k == "figures" for k, _ in items):
+            continue
+        lines.append(("head", head))
+        for kind, payload in items:
+            if kind == "p":
+                lines += [("text", s) for s in textwrap.wrap(payload, 100)]
+            elif kind == "ul":
+                for x in payload:
+                    w = textwrap.wrap(x, 96)
+                    lines += [("text", "• " + w[0])] + [("text", "  " + s) for s in w[1:]]
+            elif kind == "table":
+                head_, rows = payload
+                widths = [max(len(str(r[i])) for r in [head_] + rows) for i in range(len(head_))]
+                for r in [head_] + rows:
+                    lines.append(("mono", "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w)
+                                                    for i, (c, w) in enumerate(zip(r, widths)))))
+        lines.append(("text", ""))
+    style = {"title": (14, "bold", "sans-serif"), "sub": (8, "normal", "sans-serif"),
+             "head": (11, "bold", "sans-serif"), "text": (8.5, "normal", "sans-serif"),
+             "mono": (7, "normal", "monospace")}
+    step = {"title": 0.032, "sub": 0.022, "head": 0.03, "text": 0.0165, "mono": 0.014}
+    with PdfPages(path, metadata={"CreationDate": None, "ModDate": None, "Title": title,
+                                  "Creator": "auv-replay"}) as pdf:
+        fig, yy = None, 0.0
+        for kind, text in lines:
+            if fig is None or yy < 0.05:
+                if fig is not None:
+                    pdf.savefig(fig)
+                    plt.close(fig)
+                fig, yy = plt.figure(figsize=(8.27, 11.69)), 0.95
+            size, weight, family = style[kind]
+            fig.text(0.07, yy, text, fontsize=size, weight=weight, family=family, va="top")
+            yy -= step[kind]
+        if fig is not None:
+            pdf.savefig(fig)
+            plt.close(fig)
+        for caption, f in figs:
+            f.set_size_inches(8.27, 7.5)
+            f.text(0.02, 0.005, "\n".join(textwrap.wrap(caption, 130)), fontsize=7, va="bottom", color="0.3")
+            f.subplots_adjust(bottom=0.14)
+            pdf.savefig(f)
+
+
+def write_report(path: Path, kind: str, result, prov: Provenance, df=None, fmt: str | None = None) -> None:
+    """Write the report of `kind` ('replay' or 'calibrate') to `path`, as `fmt` ('.html' or
+    '.pdf'; by default the path's suffix)."""
+    plt = _mpl()
+    if kind == "replay":
+        figs = replay_figures(result)
+        title, sub, sections = replay_sections(result, prov)
+    else:
+        figs = calibration_figures(result, df)
+        title, sub, sections = calibration_sections(result, prov)
+    try:
+        if (fmt or Path(path).suffix).lower() == ".pdf":
+            _pdf(path, title, sub, sections, figs)
+        else:
+            Path(path).write_text(_html(title, sub, sections, figs), encoding="utf-8")
+    finally:
+        for _, f in figs:
+            plt.close(f)
