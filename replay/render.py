@@ -96,7 +96,10 @@ def blueprint(res):
             rrb.Vertical(
                 rrb.Tabs(*maps, active_tab=0) if len(maps) > 1 else maps[0],
                 rrb.Horizontal(rrb.TextDocumentView(origin="explanations", name="what happened"),
-                               rrb.TextLogView(origin="phases", name="phases"), column_shares=[3, 2]),
+                               rrb.TextLogView(origin="phases", name="phases", columns=rrb.archetypes.TextLogColumns(
+                                   text_log_columns=[rrb.components.TextLogColumn(k, visible=k == "Body")
+                                                     for k in ("EntityPath", "LogLevel", "Body")])),
+                               column_shares=[1, 1]),
                 row_shares=[3, 1]),
             rrb.Vertical(*views, row_shares=[3, 2, 2, 2, 1, 1, 2]),
             column_shares=[3, 2],
@@ -207,7 +210,17 @@ def _grid(rec, rr, res):
     return step
 
 
-def _path(rec, rr, entity, run, start_ns, k, smooth=False):
+def _label_spot(xy, placed, target) -> int:
+    """The index of the point of `xy` furthest from every spot in `placed` and from `target`,
+    among its first two thirds (the end of every run is on the target)."""
+    n = max(1, (2 * len(xy)) // 3)
+    cand = np.arange(0, n, max(1, n // 400))
+    others = np.array(placed + [target], float)
+    d = np.min(np.hypot(xy[cand, None, 0] - others[None, :, 0], xy[cand, None, 1] - others[None, :, 1]), axis=1)
+    return int(cand[int(np.argmax(d))])
+
+
+def _path(rec, rr, entity, run, start_ns, placed, target, smooth=False):
     tab = run.table
     t = tab.t.to_numpy()
     x, y = tab.x.to_numpy(float), tab.y.to_numpy(float)
@@ -217,8 +230,10 @@ def _path(rec, rr, entity, run, start_ns, k, smooth=False):
         x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
     xy = _en(x[ok], y[ok])
     rec.log(f"{entity}/path", rr.LineStrips2D([xy], colors=[run.color], radii=[0.18 if smooth else 0.09]), static=True)
-    # one label per path, placed along it, away from where the runs converge on the target
-    i = int(min(len(xy) - 1, max(0, round((0.08 + 0.07 * k) * len(xy)))))
+    # one label per path, placed along it where it is furthest from the labels already placed
+    # and from the target (where every run converges)
+    i = _label_spot(xy, placed, target)
+    placed.append(xy[i])
     rec.log(f"{entity}/label", rr.Points2D(xy[i:i + 1], colors=[run.color], radii=[0.25], labels=[run.label],
                                            show_labels=True), static=True)
     # the vehicle now: a dot and its heading, large enough to follow while scrubbing
@@ -250,8 +265,12 @@ def render(res, rec) -> dict[str, int]:
         rec.send_recording_start_time_nanos(int(start_ns - res.fault_s * 1e9))
     runs = _runs(res)
     _grid(rec, rr, res)
-    for k, (name, run) in enumerate(runs):
-        rows[f"map/{name}/vehicle"] = _path(rec, rr, f"map/{name}", run, start_ns, k, smooth=name == "logged")
+    placed: list = []  # label spots so far; the fault's and the switches' labels are near the first sample
+    tgt = _en([res.target["n"]], [res.target["e"]])[0]
+    f0 = res.logged.table.iloc[0]
+    placed.append(_en([f0.x], [f0.y])[0])
+    for name, run in runs:
+        rows[f"map/{name}/vehicle"] = _path(rec, rr, f"map/{name}", run, start_ns, placed, tgt, smooth=name == "logged")
     rows["geo/logged/vehicle"] = _geo(rec, rr, res, runs, start_ns)
     pre = pre_fault(res)
     if pre is not None:  # the transit before the fault, on the same timeline (negative since_fault)
@@ -267,8 +286,12 @@ def render(res, rec) -> dict[str, int]:
                                       show_labels=True), static=True)
     ang = np.linspace(0, 2 * math.pi, 181)
     circle = _en(tn + res.radius_m * np.cos(ang), te + res.radius_m * np.sin(ang))
-    rec.log("map/radius", rr.LineStrips2D([circle], colors=[TARGET_COLOR], radii=[0.06],
-                                          labels=[f"arrival radius {res.radius_m:g} m"]), static=True)
+    rec.log("map/radius", rr.LineStrips2D([circle], colors=[TARGET_COLOR], radii=[0.06]), static=True)
+    a = math.radians(135.0)  # the label on the circle, South-East of the target, not on it
+    rec.log("map/radius_label", rr.Points2D(_en([tn + res.radius_m * math.cos(a)], [te + res.radius_m * math.sin(a)]),
+                                            colors=[TARGET_COLOR], radii=[0.1],
+                                            labels=[f"arrival radius {res.radius_m:g} m"], show_labels=True),
+            static=True)
     lg = res.logged.table
     f0 = lg.iloc[0]
     rec.log("map/fault", rr.Points2D(_en([f0.x], [f0.y]), colors=[FAULT_COLOR], radii=[0.9],

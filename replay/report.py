@@ -465,9 +465,20 @@ def _pdf(path, title, sub, sections, figs) -> None:
             pdf.savefig(fig)
             plt.close(fig)
         for caption, f in figs:
-            f.set_size_inches(8.27, 7.5)
-            f.text(0.02, 0.005, "\n".join(textwrap.wrap(caption, 130)), fontsize=7, va="bottom", color="0.3")
-            f.subplots_adjust(bottom=0.14)
+            # a band below the laid-out figure for its caption: everything moves up, nothing is squeezed
+            w, h = f.get_size_inches()
+            band = 0.7
+            f.set_size_inches(w, h + band)
+            k = h / (h + band)
+            for ax in f.axes:
+                pos = ax.get_position()
+                ax.set_position([pos.x0, 1 - (1 - pos.y0) * k, pos.width, pos.height * k])
+            for leg in f.legends:
+                leg.set_bbox_to_anchor((0, 1 - k, 1, k), transform=f.transFigure)
+            if f._suptitle is not None:
+                f._suptitle.set_y(1 - (1 - f._suptitle.get_position()[1]) * k)
+            f.text(0.04, 0.5 * band / (h + band), "\n".join(textwrap.wrap(caption, 150)), fontsize=7.5, va="center",
+                   color="0.3")
             pdf.savefig(f)
 
 
