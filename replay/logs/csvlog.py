@@ -150,13 +150,50 @@ def _read_frame(path: Path, label: str) -> pd.DataFrame:
         sep = dialect.delimiter
     except csv.Error:
         sep = ","
-    try:
-        df = pd.read_csv(path, sep=sep, comment=None, skipinitialspace=True, on_bad_lines="skip",
-                         encoding_errors="replace", low_memory=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
-        raise BadInputError(f"{label}: not a readable CSV ({str(exc).splitlines()[0]})") from None
+    df = _read_arrow(path, sep)
+    if df is None:  # the careful path: bad bytes replaced, spaces after separators skipped
+        try:
+            df = pd.read_csv(path, sep=sep, comment=None, skipinitialspace=True, on_bad_lines="skip",
+                             encoding_errors="replace", low_memory=False)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
+            raise BadInputError(f"{label}: not a readable CSV ({str(exc).splitlines()[0]})") from None
     df.columns = [str(c) for c in df.columns]
     return df
+
+
+def _read_arrow(path: Path, sep: str) -> pd.DataFrame | None:
+    """The file read by pyarrow's multithreaded CSV reader (ISO-8601 times parsed as it goes),
+    or None when anything in it wants the careful path: bytes that are not UTF-8, a row of
+    the wrong width, a header pyarrow reads otherwise. pandas' `encoding_errors="replace"`
+    alone made its reader 5x slower on every file."""
+    import pyarrow as pa
+    import pyarrow.csv as pv
+
+    try:
+        table = pv.read_csv(path, read_options=pv.ReadOptions(block_size=1 << 24),
+                            parse_options=pv.ParseOptions(delimiter=sep),
+                            convert_options=pv.ConvertOptions(check_utf8=True, strings_can_be_null=True,
+                                                              quoted_strings_can_be_null=True))
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError, UnicodeDecodeError, OSError, ValueError):
+        return None
+    names = [str(c) for c in table.column_names]
+    if len(set(names)) < len(names) or any(not n.strip() for n in names):
+        return None  # duplicate or blank header names: pandas' reader names them
+    cols = {}
+    for name, col in zip(names, table.columns):
+        typ = col.type
+        if pa.types.is_timestamp(typ):
+            arr = col.cast(pa.timestamp("ns", tz="UTC")) if typ.tz is None else col.cast(pa.timestamp("ns", tz=typ.tz))
+            cols[name] = pd.Series(arr.to_pandas(), copy=False)
+        elif pa.types.is_integer(typ) or pa.types.is_floating(typ):
+            cols[name] = pd.Series(col.to_numpy(zero_copy_only=False).astype(float, copy=False))
+        elif pa.types.is_null(typ):
+            cols[name] = pd.Series(np.full(len(col), np.nan))
+        elif pa.types.is_string(typ) or pa.types.is_large_string(typ):
+            cols[name] = pd.Series(col.to_pandas(), dtype=object).str.strip()
+        else:  # booleans, dates, times: as text, as pandas' reader would give them
+            cols[name] = pd.Series(col.cast(pa.string()).to_pandas(), dtype=object)
+    return pd.DataFrame(cols, copy=False)
 
 
 def _numeric(s: pd.Series) -> np.ndarray:
@@ -195,7 +232,18 @@ def _time_unit_from_values(v: np.ndarray) -> str:
 
 def parse_time(col: pd.Series, name: str, unit_note: str | None, units: str, label: str) -> tuple[np.ndarray, bool, str]:
     """Integer ns and whether they are absolute (UTC)."""
-    values = _numeric(col)
+    if pd.api.types.is_datetime64_any_dtype(col):  # parsed as ISO-8601 by the reader already
+        ts = col if getattr(col.dt, "tz", None) is not None else col.dt.tz_localize("UTC")
+        ns = ts.dt.tz_convert("UTC").to_numpy(dtype="datetime64[ns]").astype("int64").astype(float)
+        ns[col.isna().to_numpy()] = np.nan
+        return ns, True, "iso8601"
+    if pd.api.types.is_numeric_dtype(col):
+        values = col.to_numpy(dtype=float)
+    else:
+        # the column's kind from a sample first: to_numeric over a column of a million ISO
+        # times costs seconds, only to find that they are not numbers
+        sample = col.dropna().head(1000)
+        values = _numeric(col) if sample.size and np.isfinite(_numeric(sample)).mean() >= 0.5 else np.full(len(col), np.nan)
     numeric_share = np.isfinite(values).mean() if values.size else 0.0
     if numeric_share < 0.5:
         try:
