@@ -213,7 +213,7 @@ def case_csv(d: Path, args) -> None:
 
     def peer():
         df = pd.read_csv(path)
-        df["t"] = pd.to_datetime(df["t"], format="ISO8601")
+        df["time"] = pd.to_datetime(df["time"], format="ISO8601")
         return df
 
     _, t_peer = _best(peer, reps=2)

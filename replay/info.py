@@ -53,7 +53,7 @@ def summarise(res: LogResult, paths: list[Path], max_gap_s: float) -> dict:
         "status": "damaged, recovered" if res.recovery.damaged else "intact",
         "recovery": df.attrs.get("recovery"),
         "recovery_details": res.recovery.details,
-        "topics": [{"name": tp.name, "type": tp.type, "count": tp.count, "read": tp.read,
+        "topics": [{"name": tp.name, "type": tp.type, "count": tp.count, "read": tp.read, "decoded": tp.decoded,
                     "rate_hz": round(tp.rate_hz, 3) if tp.rate_hz else None, "roles": tp.roles} for tp in res.topics],
         "columns": columns,
         "metadata": df.attrs.get("metadata") or {},
@@ -95,7 +95,8 @@ def render(info: dict) -> str:
         rate = f"{tp['rate_hz']:7.2f} Hz" if tp["rate_hz"] else "       - Hz"
         roles = ", ".join(tp["roles"]) if tp["roles"] else "-"
         read = "" if tp.get("read") is None or tp["read"] == tp["count"] else f" (read {tp['read']})"
-        lines.append(f"  {tp['name']:<{width}}  {tp['type']:<32} {tp['count']:>8}  {rate}  {roles}{read}")
+        how = f"  [{tp['decoded']}]" if tp.get("decoded") else ""
+        lines.append(f"  {tp['name']:<{width}}  {tp['type']:<32} {tp['count']:>8}  {rate}  {roles}{read}{how}")
     lines.append("canonical columns (valid samples, gaps, longest gap, source)")
     for c, v in info["columns"].items():
         lines.append(f"  {c:<4} {v['valid']:>8}  {v['gaps']:>3} gap(s)  longest {v['longest_gap_s']:.2f} s  {v['source'] or ''}")

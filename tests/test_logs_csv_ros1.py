@@ -261,3 +261,70 @@ def test_an_out_of_range_latitude_is_never_written_as_degrees(tmp_path):
     pd.DataFrame({"t": np.arange(50) * 0.1, "lat": 1e12, "lon": 1e12, "heading": 10.0}).to_csv(path, index=False)
     with pytest.raises(BadInputError, match="no latitude"):
         open_log(path)
+
+
+def _bag_messages(paths):
+    """(typestore of the bags' own definitions, {topic: (msgtype, [log ns], [raw bytes])})."""
+    from rosbags.rosbag1 import Reader
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.EMPTY)
+    out = {}
+    for p in paths:
+        with Reader(p) as r:
+            for c in r.connections:
+                store.register(get_types_from_msg(c.msgdef.data, c.msgtype))
+            for conn, t, raw in r.messages():
+                e = out.setdefault(conn.topic, (conn.msgtype, [], []))
+                e[1].append(t)
+                e[2].append(bytes(raw))
+    return store, out
+
+
+def test_the_ros1_fixed_layout_path_gives_what_rosbags_decodes(medusa_bags):
+    """Every MEDUSA topic, decoded with numpy from the bytes and with rosbags' deserialize_ros1,
+    through the same adapter: the same stream, value for value."""
+    from replay.logs.adapters import ADAPTERS, MessageFields
+    from replay.logs.ros1_layout import columnar
+
+    store, topics = _bag_messages(medusa_bags[1])
+    checked = set()
+    for topic, (mt, ts, raws) in topics.items():
+        if mt not in ADAPTERS:
+            continue
+        fast = columnar(store, mt, raws)
+        assert fast is not None, topic  # one layout per topic, as a recorder writes it
+        slow = MessageFields([store.deserialize_ros1(r, mt) for r in raws])
+        log = np.array(ts, np.int64)
+        a, b = ADAPTERS[mt].from_fields(topic, log, fast), ADAPTERS[mt].from_fields(topic, log, slow)
+        np.testing.assert_array_equal(a.t_ns, b.t_ns)
+        assert a.data.keys() == b.data.keys()
+        for k in a.data:
+            np.testing.assert_array_equal(a.data[k], b.data[k], err_msg=f"{topic} {k}")
+        assert fast.first("header.frame_id") == slow.first("header.frame_id")
+        checked.add(mt)
+    assert {"auv_msgs/msg/NavigationStatus", "dsor_msgs/msg/Thruster", "sensor_msgs/msg/NavSatFix"} <= checked
+
+
+def test_messages_of_two_layouts_take_the_generic_path(medusa_bags):
+    """A frame_id that changes length, or a thruster array of another size: not one layout."""
+    from replay.logs.ros1_layout import columnar
+
+    store, topics = _bag_messages(medusa_bags[1])
+    mt, _, raws = next(v for v in topics.values() if v[0] == "sensor_msgs/msg/NavSatFix")
+    msg = store.deserialize_ros1(raws[0], mt)
+    msg.header.frame_id = msg.header.frame_id + "_x"
+    other = bytes(store.serialize_ros1(msg, mt))
+    assert columnar(store, mt, raws[:5] + [other]) is None
+    msg.header.frame_id = msg.header.frame_id[:-2][::-1]  # same length, other text: still one layout
+    assert columnar(store, mt, raws[:5] + [bytes(store.serialize_ros1(msg, mt))]) is not None
+    mt, _, raws = next(v for v in topics.values() if v[0] == "dsor_msgs/msg/Thruster")
+    msg = store.deserialize_ros1(raws[0], mt)
+    msg.value = np.array([1.0, 2.0, 3.0])
+    assert columnar(store, mt, raws[:5] + [bytes(store.serialize_ros1(msg, mt))]) is None
+
+
+def test_info_says_how_each_ros1_topic_was_decoded(medusa_bags):
+    res = open_log([medusa_bags[0]])
+    decoded = {t.name: t.decoded for t in res.topics if t.read}
+    assert decoded and set(decoded.values()) == {"fixed layout (numpy)"}

@@ -70,12 +70,46 @@ def pose_to_ned(px, py, qx, qy, qz, qw, ned: bool):
     return py, px, math.pi / 2 - yaw
 
 
+class MessageFields:
+    """Field access over decoded messages (objects with attributes, or dicts): `num(path)` is
+    the field across all messages as floats, `item(path, i)` one element of a sequence field,
+    `first(path)` the first message's value (frame ids, zone names), `stamps()` the header
+    stamps in ns."""
+
+    def __init__(self, msgs: list):
+        self.msgs = msgs
+        self.n = len(msgs)
+
+    def num(self, path: str, default=np.nan) -> np.ndarray:
+        return np.array([get(m, path, default) for m in self.msgs], dtype=float)
+
+    def num_of(self, *paths: str) -> np.ndarray:
+        return np.array([first_of(m, *paths, default=np.nan) for m in self.msgs], dtype=float)
+
+    def item(self, path: str, i: int, length: int | None = None, default=np.nan) -> np.ndarray:
+        out = np.full(self.n, default, dtype=float)
+        for k, m in enumerate(self.msgs):
+            v = get(m, path, None)
+            if v is not None and len(v) > i and (length is None or len(v) == length):
+                out[k] = v[i]
+        return out
+
+    def first(self, *paths: str, default=None):
+        return first_of(self.msgs[0], *paths, default=default) if self.msgs else default
+
+    def stamps(self) -> np.ndarray:
+        return np.array([stamp_ns(m) for m in self.msgs], dtype=np.int64)
+
+
 class Adapter:
     schema_names: tuple[str, ...] = ()
     kind = ""
     provides: tuple[str, ...] = ()
 
-    def from_messages(self, topic: str, log_ns: np.ndarray, msgs: list) -> Stream:
+    def from_messages(self, topic: str, log_ns: np.ndarray, msgs: list, **kw) -> Stream:
+        return self.from_fields(topic, log_ns, MessageFields(msgs), **kw)
+
+    def from_fields(self, topic: str, log_ns: np.ndarray, f: MessageFields, **kw) -> Stream:
         raise NotImplementedError
 
 
@@ -94,17 +128,16 @@ class OdometryAdapter(Adapter):
             r[c["cov_wz"] == -1] = np.nan
         return Stream(topic, self.kind, t_ns, {"x": n, "y": e, "psi": psi, "u": u, "v": v, "r": r})
 
-    def from_messages(self, topic, log_ns, msgs):
-        cols = {k: np.array([get(m, p, np.nan) for m in msgs], dtype=float) for k, p in (
+    def from_fields(self, topic, log_ns, f):
+        cols = {k: f.num(p) for k, p in (
             ("px", "pose.pose.position.x"), ("py", "pose.pose.position.y"),
             ("qx", "pose.pose.orientation.x"), ("qy", "pose.pose.orientation.y"),
             ("qz", "pose.pose.orientation.z"), ("qw", "pose.pose.orientation.w"),
             ("vx", "twist.twist.linear.x"), ("vy", "twist.twist.linear.y"), ("wz", "twist.twist.angular.z"))}
-        covs = [list(get(m, "twist.covariance", [])) for m in msgs]
-        cols["cov_vx"] = np.array([cv[0] if len(cv) == 36 else 0.0 for cv in covs], dtype=float)
-        cols["cov_wz"] = np.array([cv[35] if len(cv) == 36 else 0.0 for cv in covs], dtype=float)
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
-        ned = bool(msgs) and is_ned_frame(get(msgs[0], "header.frame_id", ""))
+        cols["cov_vx"] = f.item("twist.covariance", 0, 36, default=0.0)
+        cols["cov_wz"] = f.item("twist.covariance", 35, 36, default=0.0)
+        t, _ = pick_times(f.stamps(), log_ns)
+        ned = f.n > 0 and is_ned_frame(f.first("header.frame_id", default=""))
         return self.from_columns(topic, t, cols, ned)
 
 
@@ -113,15 +146,13 @@ class PoseStampedAdapter(Adapter):
     kind = "pose"
     provides = ("x", "y", "psi")
 
-    def from_messages(self, topic, log_ns, msgs):
-        g = lambda p: np.array([get(m, p, np.nan) for m in msgs], dtype=float)  # noqa: E731
-        frame = get(msgs[0], "header.frame_id", None) if msgs else None
-        if frame is None and msgs:
-            frame = get(msgs[0], "frame_id", "")
+    def from_fields(self, topic, log_ns, f):
+        g = f.num
+        frame = f.first("header.frame_id", "frame_id", default="")
         n, e, psi = pose_to_ned(g("pose.position.x"), g("pose.position.y"), g("pose.orientation.x"),
                                 g("pose.orientation.y"), g("pose.orientation.z"), g("pose.orientation.w"),
                                 is_ned_frame(frame))
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
+        t, _ = pick_times(f.stamps(), log_ns)
         return Stream(topic, self.kind, t, {"x": n, "y": e, "psi": psi})
 
 
@@ -137,11 +168,9 @@ class NavSatFixAdapter(Adapter):
         lon[bad] = np.nan
         return Stream(topic, self.kind, t_ns, {"lat": lat, "lon": lon})
 
-    def from_messages(self, topic, log_ns, msgs):
-        c = {"lat": np.array([get(m, "latitude", np.nan) for m in msgs], dtype=float),
-             "lon": np.array([get(m, "longitude", np.nan) for m in msgs], dtype=float),
-             "status": np.array([get(m, "status.status", 0) for m in msgs], dtype=float)}
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
+    def from_fields(self, topic, log_ns, f):
+        c = {"lat": f.num("latitude"), "lon": f.num("longitude"), "status": f.num("status.status", 0)}
+        t, _ = pick_times(f.stamps(), log_ns)
         return self.from_columns(topic, t, c)
 
 
@@ -150,15 +179,15 @@ class ImuAdapter(Adapter):
     kind = "imu"
     provides = ("psi", "r")
 
-    def from_messages(self, topic, log_ns, msgs):
-        g = lambda p: np.array([get(m, p, np.nan) for m in msgs], dtype=float)  # noqa: E731
+    def from_fields(self, topic, log_ns, f):
+        g = f.num
         yaw = yaw_enu_from_quaternion(g("orientation.x"), g("orientation.y"), g("orientation.z"), g("orientation.w"))
-        cov0 = np.array([(list(get(m, "orientation_covariance", [0.0])) or [0.0])[0] for m in msgs], dtype=float)
-        ned = bool(msgs) and is_ned_frame(get(msgs[0], "header.frame_id", ""))
+        cov0 = f.item("orientation_covariance", 0, default=0.0)
+        ned = f.n > 0 and is_ned_frame(f.first("header.frame_id", default=""))
         psi = yaw if ned else math.pi / 2 - yaw
         psi[cov0 == -1] = np.nan  # REP-145: -1 means no orientation estimate
         r = g("angular_velocity.z") * (1.0 if ned else -1.0)
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
+        t, _ = pick_times(f.stamps(), log_ns)
         return Stream(topic, self.kind, t, {"psi": psi, "r": r})
 
 
@@ -173,9 +202,8 @@ class Float64Adapter(Adapter):
     kind = "command"
     provides = ("a_p", "a_s")
 
-    def from_messages(self, topic, log_ns, msgs, side: str = "a_p"):
-        v = np.array([get(m, "data", np.nan) for m in msgs], dtype=float)
-        return Stream(topic, self.kind, log_ns, {side: v})
+    def from_fields(self, topic, log_ns, f, side: str = "a_p"):
+        return Stream(topic, self.kind, log_ns, {side: f.num("data")})
 
 
 class ThrusterArrayAdapter(Adapter):
@@ -185,11 +213,8 @@ class ThrusterArrayAdapter(Adapter):
     kind = "command"
     provides = ("a_p", "a_s")
 
-    def from_messages(self, topic, log_ns, msgs):
-        vals = [list(get(m, "value", [])) for m in msgs]
-        a_p = np.array([v[0] if len(v) > 0 else np.nan for v in vals], dtype=float)
-        a_s = np.array([v[1] if len(v) > 1 else np.nan for v in vals], dtype=float)
-        return Stream(topic, self.kind, log_ns, {"a_p": a_p, "a_s": a_s})
+    def from_fields(self, topic, log_ns, f):
+        return Stream(topic, self.kind, log_ns, {"a_p": f.item("value", 0), "a_s": f.item("value", 1)})
 
 
 class MedusaNavigationStatusAdapter(Adapter):
@@ -201,8 +226,8 @@ class MedusaNavigationStatusAdapter(Adapter):
     provides = ("utm_n", "utm_e", "psi", "u", "v", "r", "lat", "lon")
     heading_units = "deg"
 
-    def from_messages(self, topic, log_ns, msgs):
-        g = lambda p: np.array([get(m, p, np.nan) for m in msgs], dtype=float)  # noqa: E731
+    def from_fields(self, topic, log_ns, f):
+        g = f.num
         u, v = g("body_velocity.x"), g("body_velocity.y")
         missing = (u == 0) & (v == 0)  # zero when the stack lacked a transform
         u[missing] = np.nan
@@ -212,7 +237,7 @@ class MedusaNavigationStatusAdapter(Adapter):
         lat, lon = g("global_position.latitude"), g("global_position.longitude")
         if np.any(np.isfinite(lat) & (lat != 0)):
             data["lat"], data["lon"] = lat, lon
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
+        t, _ = pick_times(f.stamps(), log_ns)
         return Stream(topic, self.kind, t, data)
 
 
@@ -225,8 +250,8 @@ class FarolNavigationStateAdapter(Adapter):
     provides = ("lat", "lon", "utm_n", "utm_e", "psi", "r")
     heading_units = "rad"
 
-    def from_messages(self, topic, log_ns, msgs):
-        g = lambda *p: np.array([first_of(m, *p, default=np.nan) for m in msgs], dtype=float)  # noqa: E731
+    def from_fields(self, topic, log_ns, f):
+        g = f.num_of
         data = {
             "lat": g("global_position.latitude", "global_position.lat"),
             "lon": g("global_position.longitude", "global_position.lon"),
@@ -235,8 +260,8 @@ class FarolNavigationStateAdapter(Adapter):
             "psi": g("orientation.z", "orientation.yaw"),
             "r": g("orientation_rate.z", "orientation_rate.yaw"),
         }
-        zone = first_of(msgs[0], "utm_position.utm_zone", "utm_position.zone", default=None) if msgs else None
-        t, _ = pick_times([stamp_ns(m) for m in msgs], log_ns)
+        zone = f.first("utm_position.utm_zone", "utm_position.zone", default=None)
+        t, _ = pick_times(f.stamps(), log_ns)
         st = Stream(topic, self.kind, t, data)
         st.utm_zone = str(zone) if zone not in (None, "") else None  # type: ignore[attr-defined]
         return st

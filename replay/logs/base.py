@@ -56,6 +56,7 @@ class TopicInfo:
     last_ns: int | None = None
     roles: list[str] = field(default_factory=list)
     read: int | None = None  # messages actually read (count is what the index or header says)
+    decoded: str | None = None  # how: "fixed layout (numpy)", "generic (rosbags)", ...
 
     @property
     def rate_hz(self) -> float | None:

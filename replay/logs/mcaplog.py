@@ -461,6 +461,7 @@ class McapLog:
         pieces: dict[str, list[Stream]] = {t: [] for t in set(chans.values())}
         self.read_counts: dict[str, int] = {}
         self._bad: dict[int, int] = {}
+        self.how: dict[str, dict[str, int]] = {}  # topic -> messages per decoding path
         n_read = 0
         for ref in self.scan.chunks:
             if ref.channels is not None and not (ref.channels & set(chans)):
@@ -525,7 +526,11 @@ class McapLog:
                 if st is not None:
                     parts.append(st)
                     rest &= ~sel
+        how = self.how.setdefault(ch.topic, {})
+        if (~rest).any():
+            how["fixed layout (numpy)"] = how.get("fixed layout (numpy)", 0) + int(np.count_nonzero(~rest))
         if rest.any():
+            how["generic (mcap_ros2)"] = how.get("generic (mcap_ros2)", 0) + int(np.count_nonzero(rest))
             st = self._generic(ch, adapter, times[rest], data, offs[rest], lens[rest], side)
             if st is not None:
                 parts.append(st)
@@ -625,6 +630,8 @@ def read_mcap(path: Path, overrides: Overrides) -> "object":
         for t in topics:
             if t.name in wanted:
                 t.read = log_.read_counts.get(t.name, 0)
+                how = log_.how.get(t.name) or {}
+                t.decoded = " + ".join(f"{k} {v:,}" if len(how) > 1 else k for k, v in sorted(how.items())) or None
         metadata = {}
         if "auv_replay" in log_.scan.metadata:
             raw = log_.scan.metadata["auv_replay"]

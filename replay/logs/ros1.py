@@ -20,6 +20,7 @@ from .adapters import ADAPTERS, Float64Adapter
 from .base import Overrides, TopicInfo, assemble, plan_roles
 from .mcaplog import heading_units_by_source, vehicle_from_topics
 from .inflate import inflate
+from .ros1_layout import columnar
 from .table import Recovery
 
 
@@ -244,9 +245,20 @@ def read_ros1(paths: list[Path], overrides: Overrides):
         if topic in streams:
             continue
         mt = types[topic]
-        items = sorted((x for fd in files for x in fd.raw.get(topic, [])), key=lambda x: x[0])
+        items = [x for fd in files for x in fd.raw.get(topic, [])]
+        if any(items[i][0] > items[i + 1][0] for i in range(len(items) - 1)):
+            items.sort(key=lambda x: x[0])
         rec.messages += len(items)
         topics[topic].read = len(items)
+        ad = ADAPTERS[mt]
+        kw = {"side": "a_s" if role == "starboard" else "a_p"} if isinstance(ad, Float64Adapter) else {}
+        fields = columnar(store, mt, [raw for _, raw in items]) if mt in store.fielddefs else None
+        if fields is not None:  # one layout: every field of every message at once
+            streams[topic] = ad.from_fields(topic, np.fromiter((t for t, _ in items), np.int64, len(items)), fields,
+                                            **kw)
+            topics[topic].decoded = "fixed layout (numpy)"
+            continue
+        topics[topic].decoded = "generic (rosbags)"
         msgs, log_ns, bad = [], [], 0
         for t, raw in items:
             try:
@@ -258,12 +270,7 @@ def read_ros1(paths: list[Path], overrides: Overrides):
             rec.details.append(f"{topic}: {bad} message(s) failed to decode and were dropped")
         if not msgs:
             continue
-        ad = ADAPTERS[mt]
-        log_arr = np.asarray(log_ns, dtype=np.int64)
-        if isinstance(ad, Float64Adapter):
-            streams[topic] = ad.from_messages(topic, log_arr, msgs, side="a_s" if role == "starboard" else "a_p")
-        else:
-            streams[topic] = ad.from_messages(topic, log_arr, msgs)
+        streams[topic] = ad.from_messages(topic, np.asarray(log_ns, dtype=np.int64), msgs, **kw)
     seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topic_list) if topic_list else "no topics"
     df = assemble(paths, "ros1", streams, plan, overrides, vehicle=vehicle_from_topics(topic_list), recovery=rec,
                   warnings=warnings, heading_units_default=heading_units_by_source(topic_list), label=label, seen=seen)

@@ -95,6 +95,7 @@ def read_rosbag2(folder: Path, overrides: Overrides):
         ti = next(t for t in topics if t.name == topic)
         ti.first_ns, ti.last_ns = int(log_ns.min()), int(log_ns.max())
         ti.read = int(log_ns.size)
+        ti.decoded = "generic (rosbags)"
         if isinstance(ad, Float64Adapter):
             streams[topic] = ad.from_messages(topic, log_ns, msgs[topic],
                                               side="a_s" if role_of[topic] == "starboard" else "a_p")

@@ -175,10 +175,11 @@ def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarr
             finite |= np.isfinite(v)
         if not data or finite.all():
             return t_ns, data, 0, 0
-    order = np.argsort(t_ns, kind="stable")
     unsorted = int(np.count_nonzero(np.diff(t_ns) < 0))
-    t_ns = t_ns[order]
-    data = {k: v[order] for k, v in data.items()}
+    if unsorted:  # else already in order (a CSV's columns share one clock with blank cells): no copy
+        order = np.argsort(t_ns, kind="stable")
+        t_ns = t_ns[order]
+        data = {k: v[order] for k, v in data.items()}
     keep = np.concatenate([[True], np.diff(t_ns) > 0]) if t_ns.size else np.zeros(0, bool)
     dup = int(np.count_nonzero(~keep))
     if data:
@@ -245,7 +246,13 @@ def _with_switch_instants(t_base: np.ndarray, streams: dict[str, Stream]) -> np.
         return t_base
     add = np.concatenate(extra)
     add = add[(add > t_base[0]) & (add < t_base[-1])]
-    return np.union1d(t_base, add) if add.size else t_base
+    if not add.size:
+        return t_base
+    # t_base is sorted and unique: insert the new instants in place (np.union1d re-sorts all)
+    add = np.unique(add)
+    pos = np.searchsorted(t_base, add)
+    add = add[t_base[np.minimum(pos, t_base.size - 1)] != add]
+    return np.insert(t_base, np.searchsorted(t_base, add), add) if add.size else t_base
 
 
 def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
