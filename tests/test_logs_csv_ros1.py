@@ -154,7 +154,7 @@ def test_medusa_split_bags_are_one_log_in_ned(medusa_bags, homing_truth, homing_
     assert len(open_log(paths).table) == len(df)  # the files themselves, or their folder
 
 
-def test_a_crash_truncated_bag_is_read_by_linear_scan(tmp_path, homing_sensed):
+def test_a_crash_truncated_bag_is_read_up_to_where_it_is_cut(tmp_path, homing_sensed):
     paths = write_medusa_bags(tmp_path / "one", homing_sensed, START_NS, ORIGIN)
     full = open_log(paths).table
     data = paths[0].read_bytes()
@@ -162,7 +162,7 @@ def test_a_crash_truncated_bag_is_read_by_linear_scan(tmp_path, homing_sensed):
     cut.write_bytes(data[: int(len(data) * 0.7)])
     res = open_log(cut)
     assert res.recovery.damaged
-    assert any("linear scan" in d for d in res.recovery.details)
+    assert res.recovery.stopped_at and "cut.bag" in res.recovery.stopped_at  # where reading stopped is said
     n = len(res.table)
     assert 0.55 * len(full) < n < 0.75 * len(full)
     assert np.allclose(res.table.x.to_numpy()[:100], full.x.to_numpy()[:100])

@@ -1,12 +1,16 @@
-"""ROS 1 bags (what the MEDUSA stack records): one bag or a split set, read through rosbags,
-decoding custom types (auv_msgs, dsor_msgs) from the definitions stored in the bag.
+"""ROS 1 bags (what the MEDUSA stack records): one bag or a split set, decoding custom types
+(auv_msgs, dsor_msgs) from the definitions stored in the bag (rosbags' typestore).
 
-rosbags refuses a crash-truncated bag ("Bag index looks damaged" / not indexed); such a bag
-is read by a linear scan of its records, parsed with rosbags' own record-header reader, up
-to where it is intact.
+Every bag is read by one linear walk of its records, up to where it is intact: rosbags'
+indexed Reader refuses a crash-truncated bag ("Bag index looks damaged") and spends most of
+its time parsing record headers in Python. Chunks are inflated with bounds; the records
+inside a chunk are walked by a compiled loop; connection records are parsed with rosbags'
+own header reader; each topic's messages are decoded at once with numpy when they share
+one layout (ros1_layout), else one by one with rosbags' deserialize_ros1.
 """
 from __future__ import annotations
 
+import functools
 import io
 import struct
 from collections import defaultdict
@@ -38,6 +42,72 @@ class _FileData:
     first: dict[str, int] = field(default_factory=dict)
     last: dict[str, int] = field(default_factory=dict)
     raw: dict[str, list[tuple[int, bytes]]] = field(default_factory=lambda: defaultdict(list))
+
+
+@functools.cache
+def _walker():
+    """The record walk inside an inflated chunk, compiled: rosbags' reader parses each record
+    header in Python (about 10 us a message, 70 % of reading a bag). A record is a uint32
+    header length, header fields (uint32 length, `name=value`), a uint32 data length and the
+    data; this returns, per record, its op, conn, time and where its data lies, and stops at
+    the first record that does not frame (the rest of the chunk is then read the careful way)."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def walk(buf):
+        n = buf.size
+        cap = n // 16 + 1
+        op = np.full(cap, -1, np.int16)
+        conn = np.full(cap, -1, np.int64)
+        sec = np.zeros(cap, np.int64)
+        nsec = np.zeros(cap, np.int64)
+        hstart = np.zeros(cap, np.int64)
+        dstart = np.zeros(cap, np.int64)
+        dlen = np.zeros(cap, np.int64)
+        k = 0
+        pos = 0
+        while pos + 4 <= n and k < cap:
+            hl = buf[pos] | (buf[pos + 1] << 8) | (buf[pos + 2] << 16) | (np.int64(buf[pos + 3]) << 24)
+            h0 = pos + 4
+            h1 = h0 + hl
+            if h1 + 4 > n:
+                break
+            q = h0
+            good = True
+            while q < h1:
+                if q + 4 > h1:
+                    good = False
+                    break
+                fl = buf[q] | (buf[q + 1] << 8) | (buf[q + 2] << 16) | (np.int64(buf[q + 3]) << 24)
+                f0 = q + 4
+                f1 = f0 + fl
+                if f1 > h1 or fl < 2:
+                    good = False
+                    break
+                # name=value: op=, conn=, time=
+                if fl == 4 and buf[f0] == 111 and buf[f0 + 1] == 112 and buf[f0 + 2] == 61:
+                    op[k] = buf[f0 + 3]
+                elif fl == 9 and buf[f0] == 99 and buf[f0 + 1] == 111 and buf[f0 + 2] == 110 and buf[f0 + 3] == 110 \
+                        and buf[f0 + 4] == 61:
+                    conn[k] = buf[f0 + 5] | (buf[f0 + 6] << 8) | (buf[f0 + 7] << 16) | (np.int64(buf[f0 + 8]) << 24)
+                elif fl == 13 and buf[f0] == 116 and buf[f0 + 1] == 105 and buf[f0 + 2] == 109 and buf[f0 + 3] == 101 \
+                        and buf[f0 + 4] == 61:
+                    sec[k] = buf[f0 + 5] | (buf[f0 + 6] << 8) | (buf[f0 + 7] << 16) | (np.int64(buf[f0 + 8]) << 24)
+                    nsec[k] = buf[f0 + 9] | (buf[f0 + 10] << 8) | (buf[f0 + 11] << 16) | (np.int64(buf[f0 + 12]) << 24)
+                q = f1
+            if not good:
+                break
+            dl = buf[h1] | (buf[h1 + 1] << 8) | (buf[h1 + 2] << 16) | (np.int64(buf[h1 + 3]) << 24)
+            if h1 + 4 + dl > n:
+                break
+            hstart[k] = pos
+            dstart[k] = h1 + 4
+            dlen[k] = dl
+            k += 1
+            pos = h1 + 4 + dl
+        return op[:k], conn[:k], sec[:k], nsec[:k], hstart[:k], dstart[:k], dlen[:k], pos
+
+    return walk
 
 
 def _scan_bag(path: Path, rec: Recovery) -> _FileData:
@@ -103,9 +173,11 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
                         if partial:
                             break
                         continue
-                    src = io.BytesIO(inner)
                     before = rec.messages
-                    try:
+                    done = _walk_chunk(inner, fd, rec)
+                    src = io.BytesIO(inner)
+                    src.seek(done)
+                    try:  # whatever the compiled walk did not frame, the careful way
                         for h2, d2, _, _ in records(src, len(inner)):
                             handle(h2, d2)
                     except EOFError as exc:
@@ -125,6 +197,39 @@ def _scan_bag(path: Path, rec: Recovery) -> _FileData:
     return fd
 
 
+def _walk_chunk(inner: bytes, fd: _FileData, rec: Recovery) -> int:
+    """The records of an inflated chunk by the compiled walk; returns how far it framed."""
+    from rosbags.rosbag1.reader import Header
+    from rosbags.typesys.msg import normalize_msgtype
+
+    buf = np.frombuffer(inner, dtype=np.uint8)
+    op, conn, sec, nsec, hstart, dstart, dlen, end = _walker()(buf)
+    for i in np.flatnonzero(op == 7):  # connections: a few, parsed as rosbags does
+        header = Header.read(io.BytesIO(inner[hstart[i]:dstart[i] - 4]))
+        data = inner[dstart[i]:dstart[i] + dlen[i]]
+        inner_h = Header.read(io.BytesIO(struct.pack("<I", len(data)) + data))
+        fd.conns.setdefault(header.get_uint32("conn"),
+                            _Conn(header.get_string("topic"), normalize_msgtype(inner_h.get_string("type")),
+                                  inner_h.get_string("message_definition")))
+    msg = np.flatnonzero(op == 2)
+    t_ns = sec[msg] * 1_000_000_000 + nsec[msg]
+    for cid in np.unique(conn[msg]):
+        c = fd.conns.get(int(cid))
+        if c is None:
+            continue
+        sel = msg[conn[msg] == cid]
+        ts = t_ns[conn[msg] == cid]
+        fd.counts[c.topic] += sel.size
+        fd.first.setdefault(c.topic, int(ts[0]))
+        fd.last[c.topic] = int(ts[-1])
+        if c.msgtype in ADAPTERS:
+            raw = fd.raw[c.topic]
+            for t, a, n in zip(ts.tolist(), dstart[sel].tolist(), dlen[sel].tolist()):
+                raw.append((t, inner[a:a + n]))
+        rec.messages += int(sel.size)
+    return int(end)
+
+
 MAGIC = b"#ROSBAG V2.0\n"
 
 
@@ -132,36 +237,6 @@ def _check_magic(path: Path, f) -> None:
     """A bounded look at the magic (a readline on a sparse or binary file reads gigabytes)."""
     if f.read(len(MAGIC)) != MAGIC:
         raise BadInputError(f"{path}: not a ROS 1 bag v2.0 (bad magic)")
-
-
-def _indexed_bag(path: Path, rec: Recovery) -> _FileData:
-    from rosbags.rosbag1 import Reader
-
-    fd = _FileData()
-    with open(path, "rb") as f:
-        _check_magic(path, f)
-    with Reader(path) as reader:
-        # rosbags inflates a chunk in one call, unbounded: a bz2 chunk of a few kilobytes
-        # took 8 GB. Its chunks get our bounded decompression instead.
-        reader.chunks = {pos: ch._replace(decompressor=_bounded(ch.decompressor)) for pos, ch in reader.chunks.items()}
-        for c in reader.connections:
-            fd.conns[c.id] = _Conn(c.topic, c.msgtype, c.msgdef.data)
-        wanted = [c for c in reader.connections if c.msgtype in ADAPTERS]
-        for c in reader.connections:
-            fd.counts[c.topic] += c.msgcount
-        for conn, t, raw in reader.messages(connections=wanted) if wanted else ():
-            fd.raw[conn.topic].append((t, raw))
-            fd.first.setdefault(conn.topic, t)
-            fd.last[conn.topic] = t
-        rec.messages += sum(c.msgcount for c in reader.connections)
-    return fd
-
-
-def _bounded(decompressor):
-    from rosbags.rosbag1.reader import decompressors
-
-    comp = next((k for k, v in decompressors.items() if v is decompressor), "none")
-    return lambda data: bytes(inflate(comp, data))
 
 
 def missing_splits(paths: list[Path]) -> list[str]:
@@ -202,16 +277,11 @@ def read_ros1(paths: list[Path], overrides: Overrides):
         rec.damaged = True
         rec.details.append(f"the split set is missing {', '.join(missing)} (rosbag record --split numbers its "
                            "files): the log has a gap there")
-    files = []
-    for p in paths:
-        try:
-            files.append(_indexed_bag(p, rec))
-        except BadInputError:
-            raise
-        except Exception as exc:  # a damaged index or chunk, whatever rosbags or a codec raises
-            rec.damaged = True
-            rec.details.append(f"{p.name}: {type(exc).__name__}: {exc}; read by a linear scan instead")
-            files.append(_scan_bag(p, rec))
+    # Every bag is read by one linear walk of its records (chunks inflated with bounds, the
+    # records inside a chunk walked by compiled code): intact, crash-truncated and damaged
+    # bags alike, without trusting the index. rosbags' indexed Reader took 70 % of the time in
+    # per-record Python and refuses a bag whose index is damaged.
+    files = [_scan_bag(p, rec) for p in paths]
     topics: dict[str, TopicInfo] = {}
     types: dict[str, str] = {}
     msgdefs: dict[str, str] = {}
