@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from scipy.stats import t as student
+from .smoothing import t_quantile
 
 from .current import Current, constant_phases, current_from_circles
 from .errors import EstimationError, TooLittleData
@@ -223,7 +223,7 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
     dpsi = float(wrap(course - sigma))
     var_course = (vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov_xy) / speed**4
     var_speed = (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov_xy) / speed**2
-    q = float(student.ppf(0.5 + level / 2, max(min(fx.df, fy.df), 1)))
+    q = t_quantile(0.5 + level / 2, max(min(fx.df, fy.df), 1))
     se_dpsi = math.sqrt(max(var_course, 0) + sigma_se**2)
     se_v = math.sqrt(max(var_speed, 0))
     if sw.source == "heading":

@@ -25,9 +25,9 @@ class Current:
         return math.hypot(self.n, self.e)
 
     def ci(self, level: float = 0.95) -> tuple[tuple[float, float], tuple[float, float]]:
-        from scipy.stats import t as student
+        from .smoothing import t_quantile
 
-        q = float(student.ppf(0.5 + level / 2, max(self.df, 1)))
+        q = t_quantile(0.5 + level / 2, max(self.df, 1))
         return (self.n - q * self.se_n, self.n + q * self.se_n), (self.e - q * self.se_e, self.e + q * self.se_e)
 
 

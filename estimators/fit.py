@@ -19,12 +19,12 @@ import numba
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares, nnls
-from scipy.signal import savgol_filter
 
 from sim import MEDUSA, PARAM_NAMES, CommandLaw, Scenario, VehicleParams, equilibrium, limit_cycle, simulate_batch
 
 from .current import constant_phases, current_from_circles
 from .errors import EstimationError, TooLittleData
+from .smoothing import savgol
 from .spiral import command_levels, wrap
 
 # Free parameters of the output-error step, as logs of their magnitudes.
@@ -111,7 +111,7 @@ FINAL_NFEV = 80  # evaluations of the last stage (about 30 ms each on a 30-minut
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
     win = max(7, int(round(window_s / dt)) | 1)
     win = min(win, (v.size - 1) | 1 if v.size % 2 == 0 else v.size)
-    return savgol_filter(v, win, 3, deriv=deriv, delta=dt)
+    return savgol(v, win, 3, deriv, dt)
 
 
 def prepare(df: pd.DataFrame, t_from=None, t_to=None) -> Prepared:
@@ -468,9 +468,9 @@ def _cluster_covariance(J: np.ndarray, res: np.ndarray, k_seg: int) -> np.ndarra
 
 
 def _t_quantile(df: int) -> float:
-    from scipy.stats import t as student
+    from .smoothing import t_quantile
 
-    return float(student.ppf(0.975, max(df, 1)))
+    return t_quantile(0.975, max(df, 1))
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import savgol_filter
+
+from .smoothing import savgol
 
 from .errors import EstimationError
 
@@ -107,7 +108,7 @@ def yaw_rate(t: np.ndarray, psi: np.ndarray, window_s: float = 2.0) -> np.ndarra
         win = (grid.size - 1) | 1
         if win < 5:
             return np.full(t.shape, np.nan)
-    r = savgol_filter(g, win, 2, deriv=1, delta=dt)
+    r = savgol(g, win, 2, 1, dt)
     return np.interp(t, grid, r, left=np.nan, right=np.nan)
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from scipy.signal import savgol_filter
+from estimators.smoothing import savgol
 
 from estimators.spiral import circular_mean, command_levels, solve_switch_delay, trend_before, wrap
 
@@ -119,7 +119,7 @@ def _smooth(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.nda
     win = max(5, int(round(window_s / dt)) | 1)
     if win >= v.size:
         win = (v.size - 2) | 1
-    return savgol_filter(v, win, 2, deriv=deriv, delta=dt)
+    return savgol(v, win, 2, deriv, dt)
 
 
 def infer_onboard_dpsi(t, x, y, psi_u, a_p, target, levels, min_distance: float = 10.0) -> tuple[float, float, float]:

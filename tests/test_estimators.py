@@ -186,3 +186,30 @@ def test_a_logger_that_samples_commands_on_its_own_rows_still_calibrates(truth_1
     assert cal.transient_end < 60 and cal.cycles >= 20
     assert math.degrees(cal.delta_psi - truth_10hz.delta_psi) == pytest.approx(0.0, abs=1.5)
     assert cal.v_f == pytest.approx(truth_10hz.v_f, rel=0.03)
+
+
+@pytest.mark.parametrize("n,window,order,deriv", [(1000, 21, 3, 0), (1000, 21, 3, 1), (500, 11, 2, 1), (50, 49, 2, 0),
+                                                  (31, 31, 3, 1), (200, 5, 2, 2)])
+def test_our_savitzky_golay_is_scipys(n, window, order, deriv):
+    """estimators.smoothing.savgol against scipy.signal.savgol_filter (mode interp), the
+    reference it replaces to keep scipy.signal out of the start-up."""
+    from scipy.signal import savgol_filter
+    from scipy.stats import t
+
+    from estimators.smoothing import savgol, t_quantile
+
+    v = np.cumsum(np.random.default_rng(n + window).normal(size=n))
+    ref = savgol_filter(v, window, order, deriv=deriv, delta=0.1)
+    np.testing.assert_allclose(savgol(v, window, order, deriv, 0.1), ref, rtol=0, atol=1e-12 * np.max(np.abs(ref)))
+    for p, df in ((0.975, 3), (0.975, 40.5), (0.5, 7), (0.995, 1)):
+        assert t_quantile(p, df) == t.ppf(p, df)
+
+
+def test_the_commands_start_without_scipy_stats_or_signal():
+    import subprocess
+    import sys
+
+    code = ("import sys, replay.cli, estimators.calibrate, estimators.fit, replay.pipeline; "
+            "print(sorted(m for m in ('scipy.stats', 'scipy.signal') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
