@@ -224,3 +224,20 @@ def test_equilibrium_is_the_steady_state_reached_from_rest():
         eq = equilibrium(vp, a0)
         assert eq.r > 0
         assert (eq.u, eq.v, eq.r) == pytest.approx((run.u.iloc[-1], run.v.iloc[-1], run.r.iloc[-1]), abs=1e-6)
+
+
+def test_idle_openmp_threads_sleep_instead_of_spinning():
+    """sim sets OMP_WAIT_POLICY=PASSIVE unless the user chose: spinning threads made the fit
+    slower on 2 threads than on 1 when the other core was busy (benchmarks/bench_threads.py)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, sim; from sim import MEDUSA, DirectionLaw, Scenario, simulate_batch; "
+            "simulate_batch([Scenario(MEDUSA, DirectionLaw(45, 15))] * 4, 5.0); print(os.environ['OMP_WAIT_POLICY'])")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "PASSIVE"
+    env["OMP_WAIT_POLICY"] = "ACTIVE"  # a user's own choice stands
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip() == "ACTIVE"
