@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
+import numba
 import numpy as np
 import pandas as pd
 
@@ -153,9 +154,14 @@ def simulate_batch(
     EV = np.empty((n, max(1, max_events), _core.N_EVENT_COLS))
     SL = np.empty((n, max(1, max_sliding), 2))
     COUNTS = np.zeros((n, 3), dtype=np.int64)
-    _core.run_batch(P, S0, T0, n_out, out_dt, h, ctrl_dt, CUR, PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
-                    cat(cmd_t), cat(cmd_ap), cat(cmd_as), cmd_off,
-                    0.5 * h if zeno_dwell is None else float(zeno_dwell), OUT, EV, SL, COUNTS)
+    # Scenarios are handed to the threads one at a time (dynamic scheduling), not in two fixed
+    # halves: with the other core busy, a fixed half waited on the busy core and 2 threads
+    # lost to 1 (benchmarks/bench_threads.py). Each scenario writes only its own rows, so the
+    # result is the same under any schedule.
+    with numba.parallel_chunksize(1):
+        _core.run_batch(P, S0, T0, n_out, out_dt, h, ctrl_dt, CUR, PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
+                        cat(cmd_t), cat(cmd_ap), cat(cmd_as), cmd_off,
+                        0.5 * h if zeno_dwell is None else float(zeno_dwell), OUT, EV, SL, COUNTS)
     return BatchResult(OUT, EV, COUNTS[:, 0], SL, COUNTS[:, 1], COUNTS[:, 2] != 0)
 
 
