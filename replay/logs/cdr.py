@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import struct
 
+import numba
 import numpy as np
 from numba import njit
 
@@ -236,5 +237,20 @@ def walk_records(buf, start, end):
 
 
 def gather(buf: np.ndarray, offsets: np.ndarray, length: int) -> np.ndarray:
-    """(n, length) block of equal-length byte strings starting at offsets."""
-    return buf[offsets[:, None] + np.arange(length)[None, :]]
+    """(n, length) block of equal-length byte strings starting at offsets (IndexError if one
+    does not lie inside `buf`). A compiled copy: numpy's 2-D fancy index built an index
+    array 8x the size of the bytes and cost a quarter of an Odometry log's ingest."""
+    offsets = np.asarray(offsets, dtype=np.int64)
+    if offsets.size and (int(offsets.min()) < 0 or int(offsets.max()) + length > buf.size):
+        raise IndexError("a field lies outside the chunk")
+    return _gather(buf, offsets, length)
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather(buf, offsets, length):
+    out = np.empty((offsets.size, length), np.uint8)
+    for i in range(offsets.size):
+        o = offsets[i]
+        for j in range(length):
+            out[i, j] = buf[o + j]
+    return out

@@ -350,6 +350,7 @@ class McapLog:
             self.size = size
             self.buf = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
             self.scan = scan(self.buf, size, str(path))
+            self._release(0, size)
             self._inline_done = False
             self._inline_counts: dict[int, int] = {}
             self._inline_times: dict[int, tuple[int, int]] = {}
@@ -443,6 +444,22 @@ class McapLog:
             return PbFactory().decoder_for(enc, schema)
         return None
 
+    def _release(self, start: int, length: int) -> None:
+        """Let the mapped pages of bytes already read go from this process's memory (they
+        stay in the page cache): a log's compressed bytes were otherwise resident to the end,
+        81 MB of a 16 h log's peak."""
+        if not isinstance(self.buf, mmap.mmap) or length <= 0 or not hasattr(mmap, "MADV_DONTNEED"):
+            return
+        page = mmap.PAGESIZE
+        a = (start // page) * page
+        b = min(self.size, start + length)
+        b = (b // page) * page if b < self.size else self.size
+        if b > a:
+            try:
+                self.buf.madvise(mmap.MADV_DONTNEED, a, b - a)
+            except (OSError, ValueError):
+                pass
+
     def read_topics(self, wanted: dict[str, str]) -> tuple[dict[str, Stream], int]:
         """Decode the topics in `wanted` (topic -> role hint); returns streams and messages read.
 
@@ -463,29 +480,51 @@ class McapLog:
         self._bad: dict[int, int] = {}
         self.how: dict[str, dict[str, int]] = {}  # topic -> messages per decoding path
         n_read = 0
+        # Inflated chunks are decoded in groups of about GROUP_BYTES (1 MiB): one decode per channel
+        # per group instead of per chunk (a 16 h log has 1,900 chunks of 40 KB, and the
+        # per-call overhead was half its ingest), while memory still holds only one group.
+        group: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        group_bytes = 0
+        chan_ids = np.array(sorted(chans), dtype=np.int64)
+
+        def flush():
+            nonlocal n_read, group, group_bytes
+            if not group:
+                return
+            big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
+            base = np.cumsum([0] + [g[0].size for g in group[:-1]])
+            for ch in chans:
+                parts = [(t[c == ch], o[c == ch] + b, n[c == ch]) for (_, o, n, c, t), b in zip(group, base)]
+                times = np.concatenate([p[0] for p in parts])
+                if not times.size:
+                    continue
+                offs = np.concatenate([p[1] for p in parts])
+                lens = np.concatenate([p[2] for p in parts])
+                st = self._decode_piece(self.scan.channels[ch], times, big, offs + 22, lens - 22, wanted[chans[ch]])
+                if st is not None:
+                    pieces[chans[ch]].append(st)
+                n_read += int(times.size)
+                self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + int(times.size)
+            group, group_bytes = [], 0
+
         for ref in self.scan.chunks:
             if ref.channels is not None and not (ref.channels & set(chans)):
                 continue
             data = _chunk_records(self.buf, ref, rec)
+            self._release(ref.data_off, ref.data_len)
             if data is None:
                 continue
             ops, offs, lens, ch_arr, times, stop = cdr.walk_records(data, 0, data.size)
-            msg = ops == OP_MESSAGE
+            keep = (ops == OP_MESSAGE) & np.isin(ch_arr, chan_ids)
             if ref.truncated:
-                n_salv = int(np.count_nonzero(msg & np.isin(ch_arr, list(chans))))
-                rec.salvaged_messages += n_salv
-            for ch in chans:
-                sel = msg & (ch_arr == ch)
-                if not np.any(sel):
-                    continue
-                st = self._decode_piece(self.scan.channels[ch], times[sel], data, offs[sel] + 22, lens[sel] - 22,
-                                        wanted[chans[ch]])
-                if st is not None:
-                    pieces[chans[ch]].append(st)
-                n_sel = int(np.count_nonzero(sel))
-                n_read += n_sel
-                self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + n_sel
+                rec.salvaged_messages += int(np.count_nonzero(keep))
+            if keep.any():
+                group.append((data, offs[keep], lens[keep], ch_arr[keep], times[keep]))
+                group_bytes += data.size
             del data
+            if group_bytes >= GROUP_BYTES:
+                flush()
+        flush()
         for ch, lt, o, n in self.scan.loose:
             if ch in chans:
                 st = self._decode_piece(self.scan.channels[ch], np.array([lt], np.int64),
@@ -579,6 +618,9 @@ class McapLog:
         if isinstance(adapter, Float64Adapter):
             return adapter.from_messages(ch.topic, log_arr, msgs, side=side)
         return adapter.from_messages(ch.topic, log_arr, msgs)
+
+
+GROUP_BYTES = 1 << 20  # chunks decoded together: most of the per-call saving, a bounded extra
 
 
 def concat_streams(parts: list[Stream]) -> Stream:
