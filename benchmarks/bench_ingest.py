@@ -224,7 +224,6 @@ def case_csv(d: Path, args) -> None:
 
 def case_calibrate(d: Path, args) -> None:
     import json
-    import resource
     import subprocess
     import sys
 
@@ -232,12 +231,17 @@ def case_calibrate(d: Path, args) -> None:
 
     path = d / "long.mcap"
     mission_file(path, args.hours)
-    exe = [sys.executable, "-m", "replay.cli", "calibrate", str(path), "--json", "-q"]
+    # the command as a user runs it; its own peak RSS printed at exit (of this run only)
+    # (VmHWM of its own memory map: ru_maxrss carries the forking parent's peak across exec)
+    code = ("import sys\nfrom replay.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            "print('RSS', next(ln.split()[1] for ln in open('/proc/self/status') if ln.startswith('VmHWM')), "
+            "file=sys.stderr)")
+    exe = [sys.executable, "-c", code, "calibrate", str(path), "--json", "-q"]
     subprocess.run(exe, capture_output=True, check=True)  # warm the page cache and numba's cache
     t0 = time.perf_counter()
     res = subprocess.run(exe, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    rss = int(res.stderr.rsplit("RSS", 1)[1].split()[0]) / 1024
     df = read_log(path)
     _, t_cal = _best(lambda: calibrate(df), reps=1)
     ok = res.returncode == 0 and json.loads(res.stdout)["delta_psi_deg"] is not None

@@ -302,7 +302,14 @@ def read_csv(path: Path, overrides: Overrides):
 
     def add(role: str, kind: str, keys: tuple[str, ...], data: dict[str, np.ndarray]) -> None:
         name = src(*keys)
-        streams[name] = Stream(name, kind, t_ns, data)
+        # a field logger's columns share one clock, each blank where its sensor was silent:
+        # each stream keeps only its own rows
+        has = np.zeros(t_ns.size, bool)
+        for v in data.values():
+            has |= np.isfinite(v)
+        if not has.all():
+            data = {k: v[has] for k, v in data.items()}
+        streams[name] = Stream(name, kind, t_ns if has.all() else t_ns[has], data)
         plan[role] = name
 
     if "x" in cols and "y" in cols:
