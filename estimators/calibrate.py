@@ -97,11 +97,13 @@ def transient_end_index(periods: np.ndarray, resolution_s: float) -> int:
 
 
 def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None = None,
-              axis: float | None = None, level: float = 0.95) -> Calibration:
+              axis: float | None = None, level: float = 0.95, current: Current | None | bool = None) -> Calibration:
     """Δψ, V_f (and their CIs), period and command levels from a spiral run under law (11)/(22).
 
     `axis` [rad] is the switching axis σ if known; by default it is inferred from the headings
-    at the switches, with the switch delay solved for (see `spiral.switching_axis`)."""
+    at the switches, with the switch delay solved for (see `spiral.switching_axis`).
+    `current`: None measures it from the window's constant-command phases; a Current (from a
+    multi-phase trial's other phases) is used as given; False means none is known."""
     warnings: list[str] = []
     for need in ("x", "y", "psi"):
         if need not in df.columns:
@@ -125,9 +127,10 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         warnings.append("no thruster commands logged: switching instants found from the yaw rate, a0 and da unknown")
     sw = find_switches(t, psi_u, a_p)
 
-    # The current, from any phase where the command holds one value.
-    current = None
-    phases = constant_phases(t, a_p, a_s) if a_p is not None else []
+    # The current, from any phase where the command holds one value (or as given).
+    given = current
+    current = given if isinstance(given, Current) else None
+    phases = constant_phases(t, a_p, a_s) if a_p is not None and given is None else []
     if phases:
         current = current_from_circles(t, x, y, psi_u, phases)
     if sw.up.size < 2 or (sw.levels is None and sw.source == "commands"):
@@ -175,12 +178,13 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         vx -= current.n
         vy -= current.e
         warnings.append(f"current {100 * current.speed:.1f} cm/s toward {math.degrees(math.atan2(current.e, current.n)) % 360:.0f}° "
-                        f"measured from {current.turns} turns at a constant command, and taken out of V_f and Δψ")
+                        f"measured from {current.turns} turns at a constant command"
+                        f"{' elsewhere in the trial' if isinstance(given, Current) else ''}, and taken out of V_f and Δψ")
     else:
         warnings.append("a constant current adds to the measured drift and one trial cannot separate the two: V_f and "
                         "Δψ include any current; log a constant-command phase (two turns or more) to measure it")
-    var_x = fx.se**2 + (current.se_n**2 if current else 0.0)
-    var_y = fy.se**2 + (current.se_e**2 if current else 0.0)
+    # the drift's variance and the current's apart: they have their own degrees of freedom
+    cur_var = (current.se_n**2, current.se_e**2) if current else (0.0, 0.0)
     speed = math.hypot(vx, vy)
     if speed == 0:
         raise TooLittleData("the spiral does not drift at all")
@@ -221,11 +225,19 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
                                   "to use the inferred one")
         sigma, sigma_se, delay = float(axis), 0.0, math.nan
     dpsi = float(wrap(course - sigma))
-    var_course = (vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov_xy) / speed**4
-    var_speed = (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov_xy) / speed**2
+    def course_speed_var(var_x, var_y, cov):
+        return ((vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov) / speed**4,
+                (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov) / speed**2)
+
+    var_course, var_speed = course_speed_var(fx.se**2, fy.se**2, cov_xy)
+    cvar_course, cvar_speed = course_speed_var(*cur_var, 0.0)
     q = t_quantile(0.5 + level / 2, max(min(fx.df, fy.df), 1))
-    se_dpsi = math.sqrt(max(var_course, 0) + sigma_se**2)
-    se_v = math.sqrt(max(var_speed, 0))
+    # a current from a few turns has few degrees of freedom: its part of each interval is
+    # widened by its own t quantile (half-widths added in quadrature), else the intervals
+    # of a trial whose current came from one short circle phase covered the truth too rarely
+    qc = t_quantile(0.5 + level / 2, max(current.df, 1)) if current else q
+    se_dpsi = math.sqrt(max(var_course, 0) + sigma_se**2 + (qc / q) ** 2 * max(cvar_course, 0))
+    se_v = math.sqrt(max(var_speed, 0) + (qc / q) ** 2 * max(cvar_speed, 0))
     if sw.source == "heading":
         warnings.append("switch delay and axis from the yaw-rate response; a logged command would be more exact")
     span = float(cent.mid[-1] - cent.mid[0])

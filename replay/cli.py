@@ -416,12 +416,14 @@ def _estimate(fn, *args, **kwargs):
 @click.option("--to", "t_to", type=Num(-1e9, 1e9, unit="s"), default=None, help="End of the window [s from log start].")
 @click.option("--axis", "axis_deg", type=Num(-360, 360, unit="deg"), default=None,
               help="The switching axis σ [deg] if known (0 for law 11); inferred from the switches otherwise.")
+@click.option("--phase", "phase_k", type=Num(1, 1000, integer=True), default=None, metavar="K",
+              help="In a trial of several level pairs, the K-th spiral phase (as listed) is the one reported.")
 @click.option("--report", "report", default=None, type=click.Path(dir_okay=False), metavar="FILE.html|FILE.pdf",
               help="Also write a report: the spiral, its centroids and drift line, Δψ, V_f, T, the axis, the "
                    "transient; one self-contained HTML file (no external requests) or a PDF.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap, t_from, t_to, axis_deg,
-              report, as_json):
+              phase_k, report, as_json):
     """Δψ and V_f (95 % CI) from a recorded spiral under law (11) or (22): the Δψ to load onboard."""
     check_inputs(log_paths)
     from estimators.calibrate import calibrate as run_calibration
@@ -435,9 +437,23 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
     res = open_log(list(log_paths), ov)
     if t_from is not None and t_to is not None and t_to <= t_from:
         raise BadInputError(f"--from {t_from} / --to {t_to}: the window is empty")
+    axis = math.radians(axis_deg) if axis_deg is not None else None
+    trial = _trial(res.table, t_from, t_to, axis)
+    if phase_k is not None and (trial is None or phase_k > len(trial.phases)):
+        n = len(trial.phases) if trial is not None else 1
+        raise BadInputError(f"--phase {phase_k}: the log has {n} spiral phase{'s' if n != 1 else ''}; give 1 to {n}")
     try:
-        cal = _estimate(run_calibration, res.table, t_from, t_to,
-                        axis=math.radians(axis_deg) if axis_deg is not None else None)
+        if trial is not None:  # several level pairs: the chosen phase, or the one with the most periods
+            k = phase_k - 1 if phase_k is not None else max(
+                range(len(trial.phases)), key=lambda i: (trial.phases[i].calibration.cycles
+                                                         if trial.phases[i].calibration else -1))
+            chosen = trial.phases[k]
+            if chosen.calibration is None:
+                raise InsufficientDataError(f"phase {k + 1} ({chosen.phase.start:.1f} … {chosen.phase.end:.1f} s): "
+                                            f"{chosen.reason}")
+            cal = chosen.calibration
+        else:
+            cal = _estimate(run_calibration, res.table, t_from, t_to, axis=axis)
     except InsufficientDataError as exc:
         if getattr(exc, "homing", False):
             exc.args = (f"{exc}; nothing to load onboard from this log: `auv-replay replay {' '.join(log_paths)}` "
@@ -450,11 +466,23 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
         raise
     if report is not None:
         write_report_file(report, "calibrate", cal, log_paths, res)
+    from estimators.phases import phase_json
+
     if as_json:
         out = cal.to_json()
+        if trial is not None:
+            out["phase"] = k + 1
+            out["phases"] = [phase_json(r) for r in trial.phases]
+            out["current_source"] = trial.current_source
+        else:
+            out["phases"] = [{"start_s": cal.window[0], "end_s": cal.window[1], "a0": cal.a0, "da": cal.da,
+                              **cal.to_json(), "reason": None}]
         if report is not None:
             out["report"] = str(report)
         click.echo(dumps(out))
+        return
+    if trial is not None:
+        click.echo(_phase_lines(trial, k))
         return
     j = cal.to_json()
     lines = [
@@ -475,6 +503,60 @@ def calibrate(log_paths, topics, columns, heading_units, time_units, origin, utm
     if report is not None:
         lines.append(f"wrote {report}")
     click.echo("\n".join(lines))
+
+
+def _trial(df, t_from, t_to, axis):
+    """The log's spiral phases calibrated one by one, when it holds more than one level pair
+    (else None: the single-spiral path)."""
+    import numpy as np
+
+    from estimators.phases import calibrate_trial, split_phases
+
+    if "a_p" not in df.columns or not np.any(np.isfinite(df.a_p.to_numpy(float))):
+        return None
+    sel = np.ones(len(df), bool)
+    if t_from is not None:
+        sel &= df.t.to_numpy() >= t_from
+    if t_to is not None:
+        sel &= df.t.to_numpy() <= t_to
+    w = df[sel]
+    phases = split_phases(w.t.to_numpy(float), w.a_p.to_numpy(float),
+                          w.a_s.to_numpy(float) if "a_s" in w.columns else None)
+    if sum(p.kind == "spiral" for p in phases) < 2:
+        return None
+    return _estimate(calibrate_trial, w, axis=axis)
+
+
+def _phase_lines(trial, chosen: int) -> str:
+    """One line per phase in time order: each spiral with its Δψ, V_f, T and periods (or why it
+    is not calibrated), the constant-command and other stretches; then the current."""
+    lines = [f"{len(trial.phases)} spiral phases (Δψ to load onboard for each level pair):"]
+    number = {r.phase.start: i for i, r in enumerate(trial.phases)}
+    for p in trial.all_phases or [r.phase for r in trial.phases]:
+        if p.kind != "spiral":
+            what = f"constant command a_p = {p.levels[0]:g} (circles: the current)" if p.kind == "constant" \
+                else "no single-thruster switching law (idle, manual or transit)"
+            lines.append(f"  -  {p.start:7.1f} … {p.end:7.1f} s  {what}")
+            continue
+        i = number[p.start]
+        c = trial.phases[i].calibration
+        head = f"{'*' if i == chosen else ' '}{i + 1:>2}  {p.start:7.1f} … {p.end:7.1f} s  a0 = {p.a0:g}, Δa = {p.da:g}"
+        if c is None:
+            lines.append(f"{head}  not calibrated: {trial.phases[i].reason}")
+            continue
+        j = c.to_json()
+        lo, hi = j["delta_psi_ci_deg"]
+        lines.append(f"{head}  Δψ = {j['delta_psi_deg']:.2f}° ({lo:.2f} … {hi:.2f})  V_f = {100 * c.v_f:.2f} cm/s "
+                     f"({100 * c.v_f_ci[0]:.2f} … {100 * c.v_f_ci[1]:.2f})  T = {c.period:.2f} s  {c.cycles} periods")
+    cur = trial.current
+    if cur is not None:
+        (n0, n1), (e0, e1) = cur.ci()
+        lines.append(f"current {100 * cur.n:.2f} N, {100 * cur.e:.2f} E cm/s (95 % CI N {100 * n0:.2f} … {100 * n1:.2f}, "
+                     f"E {100 * e0:.2f} … {100 * e1:.2f}), {trial.current_source}")
+    else:
+        lines.append(f"current: {trial.current_source}; V_f and Δψ of every phase include it")
+    lines.append("(* the phase --json and --report give; choose another with --phase K)")
+    return "\n".join(lines)
 
 
 @cli.command()

@@ -23,7 +23,7 @@ def test_calibrate_json_has_exactly_the_documented_keys(trial):
     res = run_cli("calibrate", trial, "--json")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    assert set(out) == CAL_KEYS
+    assert set(out) == CAL_KEYS | {"phases"}  # a single-phase log: the keys it always had, and its one phase
     assert -66.0 < out["delta_psi_deg"] < -63.0 and out["a0"] == 45 and out["da"] == 15
     lo, hi = out["delta_psi_ci_deg"]
     assert lo < out["delta_psi_deg"] < hi
