@@ -53,11 +53,15 @@ class Fit:
     message: str
     segments: int
     warnings: list[str] = field(default_factory=list)
+    # covariance of the logs of the free parameters (names, matrix), the scale fixed: what
+    # `levels` draws from (the standard errors alone lose how the parameters trade off)
+    param_log_cov: dict | None = None
 
     def to_json(self) -> dict:
         return {
             "params": self.params.to_dict(),
             "param_stderr": self.param_stderr,
+            "param_log_cov": self.param_log_cov,
             "scale_fixed_by": self.scale_fixed_by,
             "current": {"n": self.current[0], "e": self.current[1]},
             "current_ci": {"n": list(self.current_ci[0]), "e": list(self.current_ci[1])},
@@ -608,8 +612,16 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     g = len(prob.free)
     G = prob.log_params_jacobian()
-    se_log = np.sqrt(np.clip(np.diag(G @ cov[:g, :g] @ G.T), 0, None))
+    log_cov = G @ cov[:g, :g] @ G.T
+    se_log = np.sqrt(np.clip(np.diag(log_cov), 0, None))
     stderr = {name: abs(getattr(params, name)) * float(se_log[i]) for i, name in enumerate(prob.free)}
+    if fix_name in prob.free:  # fixing the scale subtracts the fixed parameter's log from every other but L
+        T = np.eye(g)
+        kf = prob.free.index(fix_name)
+        for i, name in enumerate(prob.free):
+            if name != "L":
+                T[i, kf] -= 1.0
+        log_cov = T @ log_cov @ T.T
     # Fix the scale by the chosen parameter (all but L scale together); K = 0.0036 is the fit's own.
     scale = abs(fix_value / getattr(params, fix_name))  # damping may be given by magnitude
     if scale != 1.0:
@@ -651,4 +663,5 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         current=cur, current_ci=((cur[0] - q * cn_se, cur[0] + q * cn_se), (cur[1] - q * ce_se, cur[1] + q * ce_se)),
         command_delay=delay, limit_cycle=lc_json, turning_radius=radius, nrmse=nrmse, converged=converged,
         message=str(sol.message), segments=len(prob.idx), warnings=warnings,
+        param_log_cov={"names": list(prob.free), "matrix": log_cov.tolist()},
     )

@@ -844,6 +844,193 @@ def write_report_file(report: str, kind: str, result, log_paths, log_result) -> 
         write_report(tmp, kind, result, prov, df=log_result.table, fmt=Path(report).suffix)
 
 
+def _level_range(text: str, option: str) -> list[float]:
+    """'30:90:5' (start:stop:step, inclusive) or '45,60,75', in % of full thrust."""
+    try:
+        if ":" in text:
+            a, b, c = (float(x) for x in text.split(":"))
+            if not (c > 0 and b >= a and (b - a) / c <= 1000):
+                raise ValueError
+            vals = [a + k * c for k in range(int(math.floor((b - a) / c + 1e-9)) + 1)]
+        else:
+            vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise BadInputError(f"{option} {text!r}: expected START:STOP:STEP (like 30:90:5) or a list like 45,60 in %") \
+            from None
+    if not vals or not all(math.isfinite(v) and 0 <= v <= 100 for v in vals):
+        raise BadInputError(f"{option} {text!r}: levels are commands in %, from 0 to 100")
+    return [round(v, 6) for v in vals]
+
+
+def _model_uncertainty(spec: str, option: str) -> tuple[dict, dict | None]:
+    """The standard errors and the log-parameter covariance of a `fit -o` file (none for
+    'medusa' or a bare parameter file)."""
+    if spec.lower() == "medusa" or not Path(spec).is_file():
+        return {}, None
+    data = json.loads(Path(spec).read_text())
+    fitd = (data.get("fit") or {}) if isinstance(data, dict) else {}
+    out = {}
+    for k, v in (fitd.get("param_stderr") or {}).items():
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(v) and v >= 0:
+            out[k] = v
+    cov = fitd.get("param_log_cov")
+    if cov is not None:
+        names, m = (cov.get("names"), cov.get("matrix")) if isinstance(cov, dict) else (None, None)
+        try:
+            ok = isinstance(names, list) and len(m) == len(names) and all(len(r) == len(names) for r in m) and \
+                all(math.isfinite(float(v)) for r in m for v in r)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise BadInputError(f"{option} {spec}: fit.param_log_cov must be {{\"names\": [...], \"matrix\": square, "
+                                "finite}}; write the model again with `auv-replay fit -o`")
+    return out, cov
+
+
+@cli.command()
+@verbosity
+@click.option("--model", "model_file", default=None, type=click.Path(), help="Vehicle model JSON (from fit -o), with its standard errors.")
+@click.option("--vehicle", "vehicle_name", default=None, type=click.Choice(["medusa"]), help="A known vehicle instead of a model file.")
+@click.option("--a0", "a0_spec", default="30:90:5", show_default=True, metavar="START:STOP:STEP|LIST", help="Mean port commands [%].")
+@click.option("--da", "da_spec", default="10:40:5", show_default=True, metavar="START:STOP:STEP|LIST", help="Switching amplitudes [%].")
+@click.option("--controller-rate", default="10", show_default=True, help="Onboard controller rate [Hz] or 'continuous'.")
+@click.option("--samples", type=Num(0, 10000, integer=True), default=200, show_default=True,
+              help="Parameter draws per pair for the 95 % intervals (0: none).")
+@click.option("--param-sd", type=Num(0, 1, unit="fraction"), default=None, metavar="FRAC",
+              help="Relative standard error of every parameter, for a model without its own (e.g. 0.05).")
+@click.option("--seed", type=Num(0, 2**32 - 1, integer=True), default=0, show_default=True, help="Seed of the draws.")
+@click.option("--current", "current_speed", type=Num(0, 5, unit="m/s"), default=None, metavar="SPEED",
+              help="Current to make headway against [m/s]: marks the pairs whose V_f beats it with --margin.")
+@click.option("--margin", type=Num(0, 10, unit="fraction"), default=0.2, show_default=True,
+              help="Required V_f over the current, as a fraction (0.2: V_f at least 1.2 x the current).")
+@click.option("--log", "log_path", default=None, type=click.Path(), metavar="TRIAL",
+              help="A calibration trial: the model's Δψ at each of its phases' levels against the calibrated one.")
+@click.option("-o", "--output", default=None, type=click.Path(dir_okay=False), help="Write the table as CSV (for the onboard software).")
+@click.option("--plot", default=None, type=click.Path(dir_okay=False), help="Write heat maps of Δψ and V_f over (a0, Δa) (.png, .svg or .pdf).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def levels(model_file, vehicle_name, a0_spec, da_spec, controller_rate, samples, param_sd, seed, current_speed, margin,
+           log_path, output, plot, as_json):
+    """The onboard table: Δψ, V_f, period, turning radius and excursion for each (a0, Δa), with 95 % intervals."""
+    from estimators import levels as lv
+
+    if bool(model_file) == bool(vehicle_name):
+        raise BadInputError("levels: give the vehicle's model with --model FILE.json (from fit -o) or --vehicle medusa")
+    spec = model_file or vehicle_name
+    params, _ = load_model(spec, "--model" if model_file else "--vehicle")
+    rate = _controller_rate(controller_rate)
+    a0s, das = _level_range(a0_spec, "--a0"), _level_range(da_spec, "--da")
+    if output:
+        check_output(output, (".csv",), "-o")
+    if plot:
+        check_output(plot, (".png", ".svg", ".pdf"), "--plot")
+    if log_path:
+        check_inputs([log_path])
+    grid, skipped = lv.pairs(a0s, das)
+    if not grid:
+        raise BadInputError(f"--a0 {a0_spec} --da {da_spec}: no feasible pair (Δa ≤ a0, a0 + Δa ≤ 100)")
+    stderr, log_cov = _model_uncertainty(spec, "--model")
+    if param_sd is not None:
+        stderr, log_cov = {k: abs(v) * param_sd for k, v in params.to_dict().items()}, None
+    cal_phases = []
+    if log_path:
+        from .logs import open_log
+
+        res = open_log([log_path])
+        trial = _trial(res.table, None, None, None)
+        if trial is not None:
+            from estimators.phases import phase_json
+
+            cal_phases = [phase_json(r) for r in trial.phases]
+        else:
+            from estimators.calibrate import calibrate as run_calibration
+
+            c = _estimate(run_calibration, res.table)
+            cal_phases = [{**c.to_json(), "a0": c.a0, "da": c.da}]
+        cal_phases = [c for c in cal_phases if c.get("a0") is not None and c.get("da") is not None]
+    extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
+    uncertain = bool(stderr) or bool(log_cov)
+    rows_all = _estimate(lv.table, params, grid + extra, stderr, int(samples) if uncertain else 0, int(seed), rate,
+                         log_cov)
+    rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
+    rec = lv.recommend(rows, float(current_speed), float(margin)) if current_speed is not None else None
+    checks = lv.consistency(check_rows, cal_phases) if cal_phases else []
+    if output:
+        import pandas as pd
+
+        from .io_util import atomic_path
+
+        flat = []
+        for r in rows:
+            f = {"a0": r["a0"], "da": r["da"]}
+            for q in lv.QUANTITIES:
+                f[q] = r[q]
+                ci = r.get(q + "_ci")
+                f[q + "_lo"], f[q + "_hi"] = (ci if ci else (None, None))
+            f["d_max_m"], f["settled"] = r["d_max_m"], r["settled"]
+            if rec is not None:
+                f["qualifies"], f["margin"] = r["qualifies"], r["margin"]
+            flat.append(f)
+        with atomic_path(output) as tmp:
+            pd.DataFrame(flat).to_csv(tmp, index=False, float_format="%.6g")
+    if plot:
+        from .io_util import atomic_path
+        from .report import levels_figure
+
+        fig = levels_figure(rows, rec)
+        with atomic_path(plot) as tmp:
+            fig.savefig(tmp, format=Path(plot).suffix[1:], metadata={"Date": None} if plot.endswith(".svg") else None)
+    if as_json:
+        click.echo(dumps({"model": spec, "controller_rate_hz": rate, "samples": int(samples) if uncertain else 0,
+                          "uncertainty": ("the fit's covariance of the parameters" if log_cov else
+                                          "parameter standard errors, drawn independently" if stderr else None),
+                          "rows": rows, "skipped": [{"a0": a, "da": d, "reason": w} for a, d, w in skipped],
+                          "recommendation": rec, "consistency": checks}))
+        return
+    lines = [f"model {spec}; {len(rows)} pairs, controller {'continuous' if rate is None else f'{rate:g} Hz'}; "
+             + (f"95 % intervals from {int(samples)} parameter draws "
+                f"({'the fit’s covariance' if log_cov else 'independent standard errors'})" if uncertain and samples else
+                "no intervals (the model has no standard errors: give --param-sd)"),
+             f"{'a0':>5} {'Δa':>4}  {'Δψ [°]':>22}  {'V_f [cm/s]':>20}  {'T [s]':>6}  {'radius':>6}  {'excursion':>9}"]
+    for r in rows:
+        ci = lambda q, k=1.0, d=1: (f" ({k * r[q + '_ci'][0]:.{d}f} … {k * r[q + '_ci'][1]:.{d}f})"  # noqa: E731
+                                    if r.get(q + "_ci") else "")
+        if not r["settled"]:
+            lines.append(f"{r['a0']:>5g} {r['da']:>4g}  {r.get('note', 'no limit cycle')}")
+            continue
+        mark = ""
+        if rec is not None:
+            mark = "  ok" if r["qualifies"] else "  too slow"
+        lines.append(f"{r['a0']:>5g} {r['da']:>4g}  {r['delta_psi_deg']:>7.2f}{ci('delta_psi_deg'):<15}  "
+                     f"{100 * r['v_f']:>5.2f}{ci('v_f', 100, 2):<15}  {r['period_s']:>6.1f}  {r['turn_radius_m']:>5.1f}m  "
+                     f"{r['excursion_m']:>8.1f}m{mark}")
+    if skipped:
+        lines.append(f"{len(skipped)} pair(s) skipped: " + "; ".join(sorted({w for _, _, w in skipped})))
+    if rec is not None:
+        b, g = rec["best"], rec["smallest_a0"]
+        if b is None:
+            lines.append(f"against {100 * rec['current']:.1f} cm/s no pair has V_f {100 * (1 + rec['margin']):.0f} % of it: "
+                         "the vehicle cannot be trusted to make headway")
+        else:
+            lines.append(f"against {100 * rec['current']:.1f} cm/s (V_f at least {1 + rec['margin']:.2f} x): best margin at "
+                         f"a0 = {b['a0']:g}, Δa = {b['da']:g}; smallest a0 that qualifies: a0 = {g['a0']:g}, Δa = {g['da']:g}")
+    for c in checks:
+        if c["agrees"] is None:
+            lines.append(f"check a0 = {c['a0']:g}, Δa = {c['da']:g}: not comparable (no calibration or no model cycle)")
+        else:
+            lines.append(f"check a0 = {c['a0']:g}, Δa = {c['da']:g}: model {c['model_deg']:.2f}° against calibrated "
+                         f"{c['calibrated_deg']:.2f}° (difference {c['difference_deg']:+.2f}°, allowed ±{c['limit_deg']:.2f}°)"
+                         + ("" if c["agrees"] else "  DISAGREE: the model or the calibration is not to be trusted here"))
+    if output:
+        lines.append(f"wrote {output}")
+    if plot:
+        lines.append(f"wrote {plot}")
+    click.echo("\n".join(lines))
+
+
 def _rerun_exe() -> str | None:
     import shutil
 

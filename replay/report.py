@@ -500,3 +500,47 @@ def write_report(path: Path, kind: str, result, prov: Provenance, df=None, fmt: 
     finally:
         for _, f in figs:
             plt.close(f)
+
+
+def levels_figure(rows, rec=None):
+    """Heat maps of Δψ and V_f over (a0, Δa); infeasible or unsettled pairs blank; with a
+    current, the pairs that beat it outlined."""
+    plt = _mpl()
+    a0s = sorted({r["a0"] for r in rows})
+    das = sorted({r["da"] for r in rows})
+    grids = {q: np.full((len(das), len(a0s)), np.nan) for q in ("delta_psi_deg", "v_f")}
+    for r in rows:
+        if r["settled"]:
+            i, j = das.index(r["da"]), a0s.index(r["a0"])
+            grids["delta_psi_deg"][i, j] = r["delta_psi_deg"]
+            grids["v_f"][i, j] = 100 * r["v_f"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    for ax, (q, title, fmt) in zip(axes, (("delta_psi_deg", "Δψ [°]", "{:.0f}"), ("v_f", "V_f [cm/s]", "{:.1f}"))):
+        g = grids[q]
+        im = ax.imshow(g, origin="lower", aspect="auto", cmap="viridis",
+                       extent=(a0s[0] - 0.5, a0s[-1] + 0.5, das[0] - 0.5, das[-1] + 0.5) if len(a0s) == 1 or
+                       len(das) == 1 else None)
+        ax.set_xticks(range(len(a0s)), [f"{a:g}" for a in a0s])
+        ax.set_yticks(range(len(das)), [f"{d:g}" for d in das])
+        ax.set_xlabel("a0 [%]")
+        ax.set_ylabel("Δa [%]")
+        ax.set_title(title)
+        ax.grid(False)
+        lo, hi = np.nanmin(g), np.nanmax(g)
+        for i in range(len(das)):
+            for j in range(len(a0s)):
+                if np.isfinite(g[i, j]):  # dark text on the light (yellow) end of viridis
+                    light = hi > lo and (g[i, j] - lo) / (hi - lo) > 0.55
+                    ax.text(j, i, fmt.format(g[i, j]), ha="center", va="center", fontsize=6.5,
+                            color="k" if light else "w")
+        fig.colorbar(im, ax=ax, shrink=0.85)
+        if rec is not None:
+            for r in rows:
+                if r.get("qualifies"):
+                    ax.add_patch(plt.Rectangle((a0s.index(r["a0"]) - 0.5, das.index(r["da"]) - 0.5), 1, 1, fill=False,
+                                               ec="#d55e00", lw=1.2))
+    if rec is not None:
+        fig.suptitle(f"outlined: V_f at least {1 + rec['margin']:.2f} x a current of {100 * rec['current']:.1f} cm/s",
+                     fontsize=9)
+    fig.tight_layout()
+    return fig

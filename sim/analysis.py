@@ -199,3 +199,88 @@ def effective_switches(traj, hold_s: float = 0.05) -> np.ndarray:
         else:
             i += 1
     return np.asarray(t)
+
+
+@dataclass(frozen=True)
+class CycleSummary:
+    """What an onboard table needs of one limit cycle (law 11 from rest): delta_psi [rad],
+    v_f [m/s], period [s], turn_radius [m] (the radius of a circle of the path length the
+    vehicle swims through the water in one period), excursion [m] (the farthest it gets from
+    the straight line of its mean motion: the half-width of the corridor the spiral sweeps)
+    and d_max [m] (Theorem 2's bound on one turn's diameter). NaN where no cycle settled."""
+
+    delta_psi: float
+    v_f: float
+    period: float
+    turn_radius: float
+    excursion: float
+    d_max: float = math.nan
+
+
+def _settled_from(t_up: np.ndarray, controller_rate: float | None) -> int | None:
+    """Index of the first up-switch after which every period is settled (limit_cycle's rule)."""
+    if t_up.size < 6:
+        return None
+    periods = np.diff(t_up)
+    late = periods[periods.size // 2:]
+    if controller_rate is None:
+        settled = float(np.median(late))
+        bad = np.nonzero(np.abs(periods - settled) > 1e-5 * settled)[0]
+    else:
+        tick = 1.0 / controller_rate + 1e-9
+        bad = np.nonzero((periods < late.min() - tick) | (periods > late.max() + tick))[0]
+    i0 = int(bad[-1]) + 1 if bad.size else 0
+    return i0 if t_up.size - 1 - i0 >= 3 else None
+
+
+def limit_cycles(runs: list[tuple[VehicleParams, float, float]], controller_rate: float | None = DEFAULT_CONTROLLER_RATE,
+                 dt: float = DEFAULT_DT, min_cycles: int = 20, block: int = 256) -> list[CycleSummary]:
+    """Limit cycles of many (params, a0, da) at once: each block of runs is one parallel
+    `simulate_batch` (law 11 from rest, long enough for min_cycles settled periods), and
+    each run is averaged by limit_cycle's procedure over its whole settled periods."""
+    from .simulate import Scenario, simulate_batch
+    from .simulate import TRAJ_COLUMNS
+
+    nan = CycleSummary(math.nan, math.nan, math.nan, math.nan, math.nan)
+    out: list[CycleSummary] = [nan] * len(runs)
+    est = []
+    for p, a0, da in runs:
+        try:
+            r_hi, r_lo = equilibrium(p, a0 + da).r, equilibrium(p, a0 - da).r
+            est.append(math.pi / r_hi + math.pi / r_lo if r_hi > 0 and r_lo > 0 and a0 - da > 0 else math.nan)
+        except (ArithmeticError, ValueError):
+            est.append(math.nan)
+    col = {c: i for i, c in enumerate(TRAJ_COLUMNS)}
+    order = [i for i in np.argsort(np.nan_to_num(est, nan=np.inf)) if math.isfinite(est[i])]
+    for b in range(0, len(order), block):
+        idx = order[b:b + block]
+        duration = (min_cycles + 12) * max(est[i] for i in idx)
+        rate = max(1.0, 40.0 / min(est[i] for i in idx))  # at least 40 samples a period
+        res = simulate_batch([Scenario(runs[i][0], DirectionLaw(runs[i][1], runs[i][2], 0.0)) for i in idx], duration,
+                             controller_rate=controller_rate, dt=dt, output_rate=rate,
+                             max_events=int(4 * duration / min(est[i] for i in idx)) + 64)
+        for k, i in enumerate(idx):
+            n_ev = min(int(res.n_events[k]), res.events.shape[1])
+            ev = res.events[k, :n_ev]
+            up = ev[:, 4] > 0
+            t_up, x_up, y_up = ev[up, 0], ev[up, 1], ev[up, 2]
+            i0 = _settled_from(t_up, controller_rate)
+            if i0 is None or res.truncated[k]:
+                continue
+            span = t_up[-1] - t_up[i0]
+            vx, vy = (x_up[-1] - x_up[i0]) / span, (y_up[-1] - y_up[i0]) / span
+            tr = res.out[k]
+            sel = (tr[:, col["t"]] >= t_up[i0]) & (tr[:, col["t"]] <= t_up[-1])
+            seg = tr[sel]
+            speed = math.hypot(vx, vy)
+            v_max = float(np.max(np.hypot(seg[:, col["u"]], seg[:, col["v"]])))
+            r_min = float(np.min(seg[:, col["r"]]))
+            # the mean path: the line through the settled cycles' centroid along the mean velocity
+            px, py = seg[:, col["x"]], seg[:, col["y"]]
+            cx, cy = float(np.mean(px)), float(np.mean(py))
+            exc = float(np.max(np.abs((px - cx) * vy - (py - cy) * vx))) / speed if speed > 0 else math.nan
+            period = span / (t_up.size - 1 - i0)
+            mean_speed = float(np.mean(np.hypot(seg[:, col["u"]], seg[:, col["v"]])))
+            out[i] = CycleSummary(math.atan2(vy, vx), speed, period, mean_speed * period / (2 * math.pi), exc,
+                                  2 * math.pi * v_max / r_min if r_min > 0 else math.inf)
+    return out

@@ -1,0 +1,146 @@
+"""The onboard table: for each command-level pair (a0, Δa) the model's limit cycle (Δψ, V_f,
+period, turning radius, the spiral's excursion from its mean path), with 95 % intervals from
+the model's uncertainty (parameter draws, all limit cycles in parallel batches), a
+recommendation against a current, and the check of a model against a trial's calibrations.
+
+Knows no file formats: parameters and standard errors in, rows out.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from sim import VehicleParams
+from sim.analysis import limit_cycles
+
+QUANTITIES = ("delta_psi_deg", "v_f", "period_s", "turn_radius_m", "excursion_m")
+
+
+def pairs(a0s, das) -> tuple[list[tuple[float, float]], list[tuple[float, float, str]]]:
+    """The feasible pairs (Δa ≤ a0, a0 + Δa ≤ 100, Δa > 0) and the rest with why not."""
+    ok, skipped = [], []
+    for a0 in a0s:
+        for da in das:
+            if da <= 0:
+                skipped.append((a0, da, "Δa must be positive"))
+            elif da > a0:
+                skipped.append((a0, da, "Δa above a0: the low command would reverse"))
+            elif a0 + da > 100:
+                skipped.append((a0, da, "a0 + Δa above 100 %"))
+            else:
+                ok.append((float(a0), float(da)))
+    return ok, skipped
+
+
+def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: int,
+                log_cov: dict | None = None) -> list[VehicleParams]:
+    """`n` parameter sets drawn log-normally about `params` (masses and damping stay positive):
+    from the fit's covariance of the parameters' logs where it is given (`fit -o` writes it;
+    poorly identified parameters that trade off keep the limit cycle, as the log did), else
+    each parameter independently with its standard error, which ignores the trade-offs and
+    gives intervals that are too wide. Parameters with neither are held."""
+    rng = np.random.default_rng(seed)
+    base = params.to_dict()
+    if log_cov and log_cov.get("names"):
+        names = [k for k in log_cov["names"] if k in base]
+        C = np.asarray(log_cov["matrix"], float)
+        if C.shape == (len(names), len(names)) and np.all(np.isfinite(C)):
+            w, V = np.linalg.eigh((C + C.T) / 2)
+            L = V * np.sqrt(np.clip(w, 0, None))  # C = L L', positive semidefinite part
+            out = []
+            for _ in range(n):
+                z = L @ rng.normal(size=len(names))
+                out.append(dataclasses.replace(params, **{k: base[k] * math.exp(z[i]) for i, k in enumerate(names)}))
+            return out
+    names = [k for k, se in stderr.items() if k in base and se is not None and math.isfinite(se) and se > 0
+             and base[k] != 0]
+    out = []
+    for _ in range(n):
+        upd = {k: base[k] * math.exp(rng.normal(0.0, stderr[k] / abs(base[k]))) for k in names}
+        out.append(dataclasses.replace(params, **upd))
+    return out
+
+
+def _wrap_deg(d):
+    return (np.asarray(d) + 180.0) % 360.0 - 180.0
+
+
+def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = None, samples: int = 200,
+          seed: int = 0, controller_rate: float | None = 10.0, log_cov: dict | None = None) -> list[dict]:
+    """One row per pair: each quantity of QUANTITIES for the model itself, and its 2.5-97.5 %
+    interval over `samples` draws (None without an uncertainty)."""
+    draws = draw_params(params, stderr or {}, samples, seed, log_cov) if (stderr or log_cov) and samples > 0 else []
+    runs = [(params, a0, da) for a0, da in level_pairs] + [(p, a0, da) for a0, da in level_pairs for p in draws]
+    cyc = limit_cycles(runs, controller_rate=controller_rate)
+    rows = []
+    k = len(draws)
+    for i, (a0, da) in enumerate(level_pairs):
+        nominal = cyc[i]
+        mine = cyc[len(level_pairs) + i * k: len(level_pairs) + (i + 1) * k]
+        row = {"a0": a0, "da": da, "delta_psi_deg": math.degrees(nominal.delta_psi), "v_f": nominal.v_f,
+               "period_s": float(nominal.period), "turn_radius_m": float(nominal.turn_radius),
+               "excursion_m": float(nominal.excursion), "d_max_m": float(nominal.d_max),
+               "settled": bool(math.isfinite(nominal.v_f))}
+        if not row["settled"]:
+            row["note"] = "no limit cycle: the vehicle does not turn at both levels, or did not settle"
+        for q in QUANTITIES:
+            row[q + "_ci"] = None
+        if mine:
+            vals = {"delta_psi_deg": np.degrees([c.delta_psi for c in mine]), "v_f": [c.v_f for c in mine],
+                    "period_s": [c.period for c in mine], "turn_radius_m": [c.turn_radius for c in mine],
+                    "excursion_m": [c.excursion for c in mine]}
+            good = np.isfinite(vals["v_f"])
+            if good.sum() >= max(10, 0.5 * len(mine)):
+                for q, v in vals.items():
+                    v = np.asarray(v, float)[good]
+                    if q == "delta_psi_deg" and row["settled"]:  # about the nominal, so a wrap cannot split it
+                        v = row[q] + _wrap_deg(v - row[q])
+                    lo, hi = np.percentile(v, [2.5, 97.5])
+                    row[q + "_ci"] = [float(lo), float(hi)]
+            if good.sum() < len(mine):
+                row["note"] = f"{len(mine) - int(good.sum())} of {len(mine)} draws found no limit cycle"
+        rows.append(row)
+    return rows
+
+
+def recommend(rows: list[dict], current: float, margin: float = 0.2) -> dict:
+    """Against a current of `current` m/s the vehicle makes headway only where V_f exceeds it:
+    a pair qualifies when its V_f (the interval's low end where there is one) is at least
+    (1 + margin) times the current. Returns the pair with the best margin and the smallest a0
+    that qualifies (the gentlest on the one thruster), and marks every row."""
+    best = gentle = None
+    for r in rows:
+        vf = r["v_f_ci"][0] if r.get("v_f_ci") else r["v_f"]
+        r["margin"] = (vf / current - 1.0) if current > 0 and math.isfinite(vf) else (math.inf if current == 0 else None)
+        r["qualifies"] = bool(r["settled"] and r["margin"] is not None and r["margin"] >= margin)
+        if r["qualifies"]:
+            if best is None or r["margin"] > best["margin"]:
+                best = r
+            if gentle is None or (r["a0"], -r["margin"]) < (gentle["a0"], -gentle["margin"]):
+                gentle = r
+    return {"current": current, "margin": margin, "best": best and {"a0": best["a0"], "da": best["da"]},
+            "smallest_a0": gentle and {"a0": gentle["a0"], "da": gentle["da"]}}
+
+
+def consistency(model_rows: list[dict], calibrations: list[dict]) -> list[dict]:
+    """The model's Δψ at each calibrated phase's levels against the phase's calibrated Δψ: a
+    disagreement beyond the combined 95 % uncertainty (the model's interval and the
+    calibration's, each taken as normal) means the model or the calibration is not to be
+    trusted there."""
+    out = []
+    for cal, row in zip(calibrations, model_rows):
+        if cal.get("delta_psi_deg") is None or not row["settled"]:
+            out.append({"a0": row["a0"], "da": row["da"], "calibrated_deg": cal.get("delta_psi_deg"),
+                        "model_deg": row["delta_psi_deg"], "difference_deg": None, "limit_deg": None,
+                        "agrees": None})
+            continue
+        diff = float(_wrap_deg(row["delta_psi_deg"] - cal["delta_psi_deg"]))
+        half_cal = (cal["delta_psi_ci_deg"][1] - cal["delta_psi_ci_deg"][0]) / 2
+        half_model = (row["delta_psi_deg_ci"][1] - row["delta_psi_deg_ci"][0]) / 2 if row.get("delta_psi_deg_ci") else 0.0
+        limit = math.hypot(half_cal, half_model)
+        out.append({"a0": row["a0"], "da": row["da"], "calibrated_deg": cal["delta_psi_deg"],
+                    "model_deg": row["delta_psi_deg"], "difference_deg": diff, "limit_deg": limit,
+                    "agrees": abs(diff) <= limit})
+    return out

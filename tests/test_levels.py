@@ -1,0 +1,95 @@
+"""`auv-replay levels`: the onboard table from a model. The truth is the reference
+simulation of the model's limit cycle (sim.limit_cycle, the paper's averaging procedure over
+40 settled periods, one run at a time), not the table's own batch."""
+import csv
+import json
+import math
+
+import pytest
+
+from sim import MEDUSA, limit_cycle
+from tests.conftest import run_cli
+
+
+def test_the_table_is_the_models_limit_cycle_at_every_pair(tmp_path):
+    out = tmp_path / "table.csv"
+    res = run_cli("levels", "--vehicle", "medusa", "--a0", "45,66", "--da", "15,33", "--json", "-o", out)
+    assert res.returncode == 0, res.stderr
+    j = json.loads(res.stdout)
+    rows = {(r["a0"], r["da"]): r for r in j["rows"]}
+    assert set(rows) == {(45, 15), (45, 33), (66, 15), (66, 33)}  # every pair: Δa <= a0 and a0 + Δa <= 100
+    for (a0, da), r in rows.items():
+        ref = limit_cycle(MEDUSA, a0, da, controller_rate=10.0)
+        assert r["delta_psi_deg"] == pytest.approx(math.degrees(ref.delta_psi), abs=0.1)
+        assert r["v_f"] == pytest.approx(ref.v_f, rel=0.005)
+        assert r["period_s"] == pytest.approx(ref.period, rel=0.01)
+        assert r["d_max_m"] == pytest.approx(ref.d_max, rel=0.02)
+        assert 0 < r["turn_radius_m"] < r["excursion_m"] * 3 and r["delta_psi_deg_ci"] is None  # no uncertainty given
+    with open(out) as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 4 and float(table[0]["delta_psi_deg"]) == pytest.approx(rows[(45, 15)]["delta_psi_deg"], abs=1e-4)
+
+
+def test_only_feasible_pairs_are_computed_and_the_rest_say_why():
+    res = run_cli("levels", "--vehicle", "medusa", "--a0", "30:90:20", "--da", "10:40:10", "--json", "--samples", "0")
+    j = json.loads(res.stdout)
+    want = {(a, d) for a in (30, 50, 70, 90) for d in (10, 20, 30, 40) if d <= a and a + d <= 100}
+    assert {(r["a0"], r["da"]) for r in j["rows"]} == want
+    assert len(j["skipped"]) == 16 - len(want) and all(s["reason"] for s in j["skipped"])
+
+
+def test_intervals_and_the_recommendation_against_a_current():
+    res = run_cli("levels", "--vehicle", "medusa", "--a0", "40:60:10", "--da", "10:30:10", "--param-sd", "0.05",
+                  "--samples", "60", "--current", "0.06", "--json")
+    j = json.loads(res.stdout)
+    for r in j["rows"]:
+        lo, hi = r["v_f_ci"]
+        assert lo <= r["v_f"] <= hi and r["delta_psi_deg_ci"][0] <= r["delta_psi_deg"] <= r["delta_psi_deg_ci"][1]
+        assert r["qualifies"] == (lo >= 1.2 * 0.06)  # V_f's low end beats the current with the 20 % margin
+    ok = [r for r in j["rows"] if r["qualifies"]]
+    rec = j["recommendation"]
+    best = max(ok, key=lambda r: r["margin"])
+    assert rec["best"] == {"a0": best["a0"], "da": best["da"]}
+    assert rec["smallest_a0"]["a0"] == min(r["a0"] for r in ok)
+
+
+def test_bad_levels_input_is_one_line(tmp_path):
+    for args, msg in ((["--a0", "30:90"], "START:STOP:STEP"), (["--a0", "120"], "0 to 100"), ([], None),
+                      (["-o", tmp_path / "t.txt"], ".csv")):
+        base = ["levels"] + (["--vehicle", "medusa"] if msg is not None else [])
+        res = run_cli(*base, *args)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert (msg or "--model") in res.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path):
+    """Fit the multi-phase trial (three level pairs of a vehicle that is not MEDUSA), then the
+    table at two pairs it never ran; and the consistency check against the trial agrees for
+    that model and flags MEDUSA's."""
+    from replay.logs.writer import write_mission_mcap
+    from sim.sensors import sense
+    from tests.test_phases import PAIRS, SENSORS, VEHICLE, trial
+
+    truths = [limit_cycle(VEHICLE, a0, da, controller_rate=10.0) for a0, da in PAIRS]
+    truth, _ = trial(truths)
+    log = tmp_path / "trial.mcap"
+    write_mission_mcap(log, sense(truth, SENSORS, seed=2), 1_780_308_000_000_000_000, "x", (38.7, -9.2),
+                       {"origin": [38.7, -9.2]}, 0.5)
+    model = tmp_path / "model.json"
+    assert run_cli("fit", log, "-o", model, "-q").returncode == 0
+    res = run_cli("levels", "--model", model, "--a0", "50,70", "--da", "15,20", "--samples", "100", "--json",
+                  "--log", log, "--plot", tmp_path / "t.png")
+    assert res.returncode == 0, res.stderr
+    j = json.loads(res.stdout)
+    rows = {(r["a0"], r["da"]): r for r in j["rows"]}
+    for a0, da in ((50, 20), (70, 15)):
+        ref = limit_cycle(VEHICLE, a0, da, controller_rate=10.0)
+        assert rows[(a0, da)]["delta_psi_deg"] == pytest.approx(math.degrees(ref.delta_psi), abs=2.0)
+        assert rows[(a0, da)]["v_f"] == pytest.approx(ref.v_f, rel=0.04)
+    assert "covariance" in j["uncertainty"]
+    checked = [c for c in j["consistency"] if c["agrees"] is not None]
+    assert len(checked) == 3 and all(c["agrees"] for c in checked)
+    assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    wrong = run_cli("levels", "--vehicle", "medusa", "--a0", "50", "--da", "15", "--log", log)
+    assert wrong.returncode == 0 and wrong.stdout.count("DISAGREE") == 3
