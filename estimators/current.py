@@ -78,7 +78,17 @@ def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], 
     # one line per phase would be exact; a common slope with per-phase offsets is the same
     # drift: fit it with phase dummies
     fx, fy = fit_drift(np.asarray(mids), np.asarray(cx), np.asarray(cy), groups=_groups(mids, spans))
-    return Current(fx.slope, fy.slope, fx.se, fy.se, len(mids), (spans[0][0], spans[-1][1]), df=fx.df)
+    # Beyond the centroids' scatter, a few turns after a change of command carry the
+    # vehicle's speed transient and 1 Hz fixes alias with the turn: over 32 simulated
+    # circle phases (tests/test_phases.py's vehicle) the errors were 1.4-1.7 times the
+    # scatter's standard error. An extra 0.4 mm/s (1 sd) is counted: with it the V_f
+    # intervals of 40 three-phase trials covered the truth in 94 %, and in 99 % of 40 others
+    # (seeds 40-79) that were not used to choose it; without it, in 88 %.
+    se_n, se_e = math.hypot(fx.se, CIRCLE_MODEL_SD), math.hypot(fy.se, CIRCLE_MODEL_SD)
+    return Current(fx.slope, fy.slope, se_n, se_e, len(mids), (spans[0][0], spans[-1][1]), df=fx.df)
+
+
+CIRCLE_MODEL_SD = 0.0004  # m/s
 
 
 def _groups(mids, spans) -> np.ndarray:

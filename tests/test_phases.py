@@ -85,11 +85,7 @@ def test_each_phase_meets_the_accuracy_target_through_the_real_ingest(truths, tm
     assert bad.returncode == 2 and "4 spiral phases" in bad.stderr
 
 
-def test_the_intervals_cover_the_truth_in_40_trials(truths):
-    """Δψ's intervals cover the truth in at least 90 % of the phases. V_f's: in at least 85 %;
-    the goal is 90 % and is not met yet (measured 88 %): the current from 1 Hz circles is off by
-    up to 3-5 of its standard errors (turn centroids alias the fixes' phase), and V_f carries
-    its error. Issue 15 stays open on it."""
+def test_the_intervals_cover_the_truth_in_90_percent_of_40_trials(truths):
     hit = {"dpsi": 0, "vf": 0}
     n = 40
     for seed in range(n):
@@ -99,7 +95,7 @@ def test_the_intervals_cover_the_truth_in_40_trials(truths):
             c = r.calibration
             hit["dpsi"] += c.delta_psi_ci[0] <= t.delta_psi <= c.delta_psi_ci[1]
             hit["vf"] += c.v_f_ci[0] <= t.v_f <= c.v_f_ci[1]
-    assert hit["dpsi"] / (3 * n) >= 0.9 and hit["vf"] / (3 * n) >= 0.85, hit
+    assert hit["dpsi"] / (3 * n) >= 0.9 and hit["vf"] / (3 * n) >= 0.9, hit
 
 
 def test_a_single_spiral_log_keeps_its_keys_and_gains_one_phase():
