@@ -9,6 +9,7 @@ import contextlib
 import json
 import logging
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -1029,6 +1030,92 @@ def levels(model_file, vehicle_name, a0_spec, da_spec, controller_rate, samples,
     if plot:
         lines.append(f"wrote {plot}")
     click.echo("\n".join(lines))
+
+
+@cli.command()
+@verbosity
+@click.argument("command", type=click.Choice(["calibrate", "fit", "replay"]))
+@click.argument("log_paths", metavar="LOG_OR_FOLDER...", nargs=-1, required=True, type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="The summary, OUT.parquet.")
+@click.option("--csv", "also_csv", is_flag=True, help="Also write the summary as OUT.csv beside it.")
+@click.option("--workers", type=Num(1, 1024, integer=True), default=None,
+              help="Worker processes of the local cluster [default: the cores].")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:8786|synchronous",
+              help="An existing Dask scheduler (its workers must read the logs' paths, or use --upload), or "
+                   "'synchronous' to run in this process.")
+@click.option("--upload", is_flag=True, help="Send each log's bytes with its task (workers on other machines).")
+@click.option("--upload-limit", default="256MiB", show_default=True, help="Largest log --upload sends.")
+@click.option("--timeout", type=Num(1, 1e6, unit="s"), default=1800.0, show_default=True,
+              help="A log whose run takes longer is killed and recorded as such.")
+@click.option("--memory-limit", default="4GiB", show_default=True,
+              help="Address-space cap of each log's run (0: none); over it, the run is recorded as 'memory'.")
+@click.option("--rrd-dir", default=None, type=click.Path(file_okay=False), help="replay: write the recordings here.")
+@click.option("--option", "cmd_options", multiple=True, metavar="ARG",
+              help="An option passed to every run, e.g. --option=--vehicle --option=medusa.")
+def batch(command, log_paths, output, also_csv, workers, scheduler, upload, upload_limit, timeout, memory_limit, rrd_dir,
+          cmd_options):
+    """Run calibrate, fit or replay over many logs on Dask: one row per log in OUT.parquet.
+
+    Folders are searched for logs (.mcap, .bag and split sets, rosbag2 folders, .csv). By
+    default a local cluster of worker processes runs them; --scheduler tcp://HOST:8786 uses
+    an existing Dask cluster, whose workers must be able to read the logs' paths (or use
+    --upload). A bad, damaged or hostile log is a row with its status, never the end of the
+    batch. Rerunning with the same -o skips logs whose SHA-256 and options have a row."""
+    import pandas as pd
+
+    from .batch import _parse_bytes, campaign_table, find_logs, run_batch
+    from .io_util import atomic_path
+
+    check_inputs(log_paths)
+    out, _ = check_output(output, (".parquet",), "-o", inputs=log_paths)
+    try:
+        mem, up_max = _parse_bytes(memory_limit), _parse_bytes(upload_limit)
+    except ValueError as exc:
+        raise BadInputError(f"--memory-limit/--upload-limit {exc}") from None
+    if rrd_dir and not Path(rrd_dir).is_dir():
+        raise BadInputError(f"--rrd-dir {rrd_dir}: no such folder")
+    if scheduler and scheduler != "synchronous" and not re.match(r"^(tcp|tls|ws|wss|inproc)://[^\s]+$", scheduler):
+        raise BadInputError(f"--scheduler {scheduler!r}: expected a Dask scheduler address like tcp://10.0.0.5:8786, "
+                            "or 'synchronous'")
+    units = find_logs(log_paths)
+    if not units:
+        raise BadInputError(f"{', '.join(log_paths)}: no logs found (.mcap, .bag, .csv, rosbag2 folders)")
+    args = list(cmd_options)
+    old_rows: list = []
+    if out.exists():
+        try:
+            old = pd.read_parquet(out)
+            if not {"sha256", "options_key", "command", "status"} <= set(old.columns):
+                raise ValueError("no sha256/options_key/command/status columns")
+        except Exception as exc:
+            raise BadInputError(f"-o {out}: exists but is not a summary this tool wrote ({type(exc).__name__}); "
+                                "write elsewhere or remove it") from None
+        old_rows = old.to_dict("records")
+    quiet = click.get_current_context().find_root().obj.get("quiet", False)
+
+    def progress(msg: str) -> None:
+        if not quiet:
+            click.echo(f"auv-replay: batch: {msg}", err=True)
+
+    def save(rows) -> None:
+        df = pd.DataFrame(rows)
+        with atomic_path(out) as tmp:
+            df.to_parquet(tmp, index=False)
+        if also_csv:
+            with atomic_path(out.with_suffix(".csv")) as tmp:
+                df.to_csv(tmp, index=False)
+
+    import socket
+
+    try:
+        rows = run_batch(command, units, args, scheduler=scheduler, workers=int(workers) if workers else None,
+                         timeout=float(timeout), memory_limit=mem, upload=upload, upload_max=up_max, rrd_dir=rrd_dir,
+                         old_rows=old_rows, save=save, progress=progress)
+    except (OSError, socket.timeout, TimeoutError) as exc:
+        raise BadInputError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc}); start one with "
+                            "`dask scheduler`, or leave --scheduler out for a local cluster") from None
+    click.echo(campaign_table(rows, command))
+    click.echo(f"wrote {out}" + (f" and {out.with_suffix('.csv')}" if also_csv else ""))
 
 
 def _rerun_exe() -> str | None:

@@ -110,7 +110,15 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
         raise BadInputError(f"{paths[0]}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from None
     if len(table) == 0:
         raise BadInputError(f"{paths[0]}: no usable navigation samples")
-    return LogResult(table, topics, rec, fmt)
+    result = LogResult(table, topics, rec, fmt)
+    for observer in on_open:
+        observer(result)
+    return result
+
+
+# Called with every LogResult open_log returns (the batch child reads a log's provenance
+# from the very ingest its command made).
+on_open: list = []
 
 
 def read_log(paths, **overrides) -> pd.DataFrame:

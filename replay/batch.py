@@ -1,0 +1,397 @@
+"""Batch runs over many logs on Dask: `auv-replay batch {calibrate|fit|replay} LOG_OR_FOLDER...`.
+
+Each log is one Dask task. The task runs the command itself, `auv-replay CMD LOG --json`, in
+a child process of the worker, with `--timeout` and `--memory-limit`. So a hostile or broken
+log costs one child, never the worker: a timeout or a memory cap kills only that child. The
+child also reports the log's provenance (format, UTC start, duration, vehicle, recovery)
+from the same ingest. Dask schedules the tasks, retries those whose worker died, and holds
+the cluster: a LocalCluster of worker processes by default, or any scheduler by address. No
+scheduler, queue or pool of our own.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+LOG_SUFFIXES = (".mcap", ".bag", ".csv")
+STATUS_BY_EXIT = {0: "ok", 1: "internal", 2: "bad input", 3: "too little data", 130: "interrupted", 143: "terminated"}
+
+
+def find_logs(paths) -> list[list[Path]]:
+    """The logs under `paths`, each as the list of files the reader takes: a file; a set of
+    split bags (NAME_0.bag, NAME_1.bag, ...) as one log; a rosbag2 folder (metadata.yaml)
+    as one log. Folders are searched recursively, in name order."""
+    units: list[list[Path]] = []
+    bags: dict[tuple[Path, str], list[Path]] = {}
+
+    def add_file(f: Path) -> None:
+        if f.suffix.lower() == ".bag":
+            m = re.fullmatch(r"(.*)_(\d+)\.bag", f.name)
+            key = (f.parent, m.group(1)) if m else (f.parent, f.name)
+            bags.setdefault(key, []).append(f)
+        elif f.suffix.lower() in LOG_SUFFIXES:
+            units.append([f])
+
+    def walk(d: Path) -> None:
+        if (d / "metadata.yaml").is_file():
+            units.append([d])
+            return
+        for q in sorted(d.iterdir()):
+            if q.is_dir():
+                walk(q)
+            elif q.is_file():
+                add_file(q)
+
+    for p in map(Path, paths):
+        if p.is_dir():
+            walk(p)
+        elif p.is_file():
+            add_file(p)
+    for key in sorted(bags, key=lambda k: (str(k[0]), k[1])):
+        units.append(sorted(bags[key], key=lambda f: (len(f.name), f.name)))
+    return units
+
+
+def unit_sha256(unit: list[Path]) -> str:
+    """SHA-256 of a log: of its one file, or of its files' digests in order."""
+    from .report import log_files, sha256_file
+
+    files = log_files(unit)
+    if len(files) == 1:
+        return sha256_file(files[0])
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + sha256_file(f).encode())
+    return h.hexdigest()
+
+
+def unit_label(unit: list[Path]) -> str:
+    return str(unit[0]) if len(unit) == 1 else f"{unit[0].parent}/{unit[0].name} (+{len(unit) - 1} split)"
+
+
+def flatten(obj, prefix: str = "") -> dict:
+    """A command's JSON as flat columns: nested keys joined by '_', two-element intervals as
+    _lo/_hi, other lists as JSON text."""
+    out = {}
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            key = f"{prefix}_{k}" if prefix else str(k)
+            if isinstance(v, dict):
+                out.update(flatten(v, key))
+            elif isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) or x is None for x in v):
+                out[f"{key}_lo"], out[f"{key}_hi"] = v
+            elif isinstance(v, list):
+                out[key] = json.dumps(v, allow_nan=False, default=str)
+            else:
+                out[key] = v
+    return out
+
+
+def _parse_bytes(text: str) -> int:
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([KMGT]?)(i?B)?\s*", str(text), re.I)
+    if not m:
+        raise ValueError(f"{text!r}: a size like 2GiB or 500MB")
+    mult = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}[m.group(2).upper()]
+    return int(float(m.group(1)) * mult)
+
+
+def run_task(command: str, unit: list[str], args: list[str], timeout: float, memory_limit: int,
+             upload: dict[str, bytes] | None = None, rrd_dir: str | None = None) -> dict:
+    """One log, on a worker: the command in a child process; returns the summary row's
+    fields (never raises: every outcome is a row)."""
+    t0 = time.perf_counter()
+    tmp = None
+    paths = list(unit)
+    try:
+        if upload:  # the bytes came with the task: a worker that cannot read the client's paths
+            tmp = tempfile.mkdtemp(prefix="auv-replay-batch.")
+            paths = []
+            for name, data in upload.items():
+                dst = Path(tmp) / name
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                dst.write_bytes(data)
+                if "/" not in name:
+                    paths.append(str(dst))
+            if not paths:
+                paths = [str(Path(tmp) / next(iter(upload)).split("/")[0])]
+        extra = list(args)
+        if command == "replay":
+            stem = Path(unit[0]).name.replace(".", "_")
+            out_dir = Path(rrd_dir) if rrd_dir else (Path(tmp) if tmp else Path(unit[0]).parent)
+            extra += ["--rrd", str(out_dir / f"{stem}.rrd")]
+        cmd = [sys.executable, "-m", "replay.batch", command, *paths, *extra]
+
+        def limits():  # in the child only: its address space, and a session of its own
+            import resource
+
+            if memory_limit > 0:
+                resource.setrlimit(resource.RLIMIT_AS, (memory_limit, memory_limit))
+
+        env = dict(os.environ, RUST_LOG="off", PYTHONWARNINGS="ignore")
+        try:
+            res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, preexec_fn=limits, env=env,
+                                 stdin=subprocess.DEVNULL)
+        except subprocess.TimeoutExpired:
+            return {"status": "timeout", "exit_code": 124, "message": f"killed after the --timeout of {timeout:g} s",
+                    "wall_s": time.perf_counter() - t0}
+        row = {}
+        lines = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
+        if lines:
+            try:
+                row = json.loads(lines[-1])
+            except ValueError:
+                row = {}
+        err = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+        code = res.returncode
+        status = STATUS_BY_EXIT.get(code, "internal")
+        message = re.sub(r"^auv-replay: (error|ERROR|WARNING): ", "", err[-1]) if err and code != 0 else ""
+        out_of_memory = any(s in res.stderr for s in ("MemoryError", "std::bad_alloc", "into memory",
+                                                         "Cannot allocate memory"))
+        if code < 0 or (out_of_memory and memory_limit > 0):
+            status = "memory" if out_of_memory or code == -9 else f"signal {-code}"
+            message = (f"over the --memory-limit of {memory_limit / 2**30:.2f} GiB ({message})" if status == "memory"
+                       else f"the child died of signal {-code}")
+        prov = row.pop("_log", {}) if isinstance(row, dict) else {}
+        if status == "ok" and prov.get("damaged"):
+            status = "recovered"
+            message = prov.get("recovery") or "damaged log, recovered"
+        if isinstance(row, dict) and row.get("warnings") and not message:
+            message = "; ".join(map(str, row["warnings"]))[:500]
+        out = {"status": status, "exit_code": code if code >= 0 else 1, "message": message,
+               "wall_s": time.perf_counter() - t0, **{f"log_{k}": v for k, v in prov.items() if k != "damaged"}}
+        out["result"] = row
+        return out
+    except Exception as exc:  # the task itself must never take the worker down
+        return {"status": "internal", "exit_code": 1, "message": f"{type(exc).__name__}: {exc}",
+                "wall_s": time.perf_counter() - t0}
+    finally:
+        if tmp and command != "replay":
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _child(argv: list[str]) -> None:
+    """`python -m replay.batch CMD LOG... [options]`: the command's own CLI with --json, plus
+    a `_log` object (the log's provenance from the same ingest) in the printed JSON."""
+    import io
+    from contextlib import redirect_stdout
+
+    from . import logs
+    from .cli import main
+
+    seen = []
+    logs.on_open.append(seen.append)
+    buf = io.StringIO()
+    code = 0
+    try:
+        with redirect_stdout(buf):
+            main([*argv, "--json", "-q"])
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    text = buf.getvalue().strip()
+    try:
+        out = json.loads(text) if text else {}
+    except ValueError:
+        out = {}
+    if seen:
+        r = seen[-1]
+        df = r.table
+        start = (df.attrs or {}).get("start_utc_ns")
+        t = df.t.to_numpy(float) if len(df) else None
+        out["_log"] = {
+            "format": r.fmt,
+            "utc_start": None if start is None or t is None else
+            __import__("numpy").datetime_as_string(__import__("numpy").datetime64(int(start + t[0] * 1e9), "ns"),
+                                                   unit="ms") + "Z",
+            "duration_s": None if t is None else float(t[-1] - t[0]),
+            "vehicle": (df.attrs or {}).get("vehicle"),
+            "rows": len(df),
+            "damaged": bool(r.recovery.damaged),
+            "recovery": str(df.attrs.get("recovery") or "") or None,
+        }
+    print(json.dumps(out, allow_nan=False, default=_jsonable))
+    sys.stdout.flush()
+    sys.exit(code)
+
+
+def _jsonable(o):
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1:])
+
+
+def options_key(command: str, args: list[str]) -> str:
+    """What makes two runs of a log the same run: the command and its options."""
+    return hashlib.sha256(json.dumps([command, list(args)]).encode()).hexdigest()[:16]
+
+
+def _client(scheduler: str | None, workers: int | None, memory_limit: int):
+    """A Dask client: an existing scheduler by address, or a LocalCluster of worker processes
+    on this machine (one thread each: the tasks are processes of their own)."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if not logging.getLogger("auv_replay").isEnabledFor(logging.DEBUG):
+        for name in ("distributed", "tornado", "bokeh"):  # the engine's own chatter, unless -v
+            logging.getLogger(name).setLevel(logging.ERROR)
+    if scheduler:
+        return Client(scheduler, timeout="20s"), None
+    n = workers or os.cpu_count() or 1
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
+                           host="127.0.0.1", memory_limit=0, silence_logs=50)
+    return Client(cluster), cluster
+
+
+def run_batch(command: str, units: list[list[Path]], args: list[str], *, scheduler: str | None, workers: int | None,
+              timeout: float, memory_limit: int, upload: bool, upload_max: int, rrd_dir: str | None,
+              old_rows: list[dict], save, progress) -> list[dict]:
+    """Run `command` over `units` on Dask. `old_rows` are the summary's rows so far (all of
+    them are kept; a log whose SHA-256 already has a row with this command and these options
+    is skipped); `save(rows)` is called with every row so far, at most every 5 s and at the
+    end, so an interrupted batch resumes from its last save."""
+    key = options_key(command, args)
+    done_rows = {(r.get("sha256"), key) for r in old_rows if r.get("options_key") == key and r.get("command") == command}
+    rows: list[dict] = list(old_rows)
+    todo = []
+    for unit in units:
+        sha = unit_sha256(unit)
+        if (sha, key) in done_rows:
+            continue
+        todo.append((unit, sha))
+    skipped = len(units) - len(todo)
+    base = {"command": command, "options": " ".join(args), "options_key": key}
+
+    def row_of(unit, sha, res):
+        r = {"path": unit_label(unit), "sha256": sha, **base}
+        result = res.pop("result", None) or {}
+        r.update({k: v for k, v in res.items()})
+        r.update(flatten(result))
+        return r
+
+    if not todo:
+        progress(f"nothing to do: all {len(units)} log(s) already have a row (skipped {skipped})")
+        save(rows)
+        return rows
+    progress(f"{len(todo)} log(s) to run, {skipped} skipped (already in the summary with these options)")
+    t0 = time.perf_counter()
+    last_save = time.monotonic()
+
+    def payload(unit):
+        if not upload:
+            return None
+        files = {}
+        from .report import log_files
+
+        for f in log_files(unit):
+            rel = f.name if len(unit) > 1 or f == unit[0] else f"{unit[0].name}/{f.relative_to(unit[0])}"
+            files[rel] = f.read_bytes()
+        if sum(map(len, files.values())) > upload_max:
+            raise ValueError(f"{unit_label(unit)}: larger than the --upload limit of {upload_max / 2**20:.0f} MiB")
+        return files
+
+    if scheduler == "synchronous":
+        for i, (unit, sha) in enumerate(todo):
+            rows.append(row_of(unit, sha, run_task(command, [str(p) for p in unit], args, timeout, memory_limit,
+                                                   None, rrd_dir)))
+            _report(progress, i + 1, len(todo), rows, t0, 0)
+            if time.monotonic() - last_save > 5:
+                save(rows)
+                last_save = time.monotonic()
+        save(rows)
+        return rows
+
+    from distributed import as_completed
+    from distributed.client import FutureCancelledError
+
+    client, cluster = _client(scheduler, workers, memory_limit)
+    try:
+        link = client.dashboard_link
+        progress(f"Dask: {len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s) at "
+                 f"{client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
+        futures = {}
+        for unit, sha in todo:
+            try:
+                data = payload(unit)
+            except (ValueError, OSError) as exc:
+                rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
+                                               "wall_s": 0.0}))
+                continue
+            fut = client.submit(run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir,
+                                key=f"auv-replay-{command}-{sha[:12]}-{key}", pure=False, retries=1)
+            futures[fut] = (unit, sha)
+        n_done = 0
+        for fut in as_completed(list(futures)):
+            unit, sha = futures[fut]
+            try:
+                res = fut.result()
+            except (FutureCancelledError, Exception) as exc:  # the worker died twice (KilledWorker), or was lost
+                res = {"status": "worker died", "exit_code": 1, "wall_s": math.nan,
+                       "message": f"{type(exc).__name__}: the worker running it died (retried once): {exc}"[:500]}
+            rows.append(row_of(unit, sha, res))
+            n_done += 1
+            running = sum(1 for f in futures if f.status == "pending")
+            _report(progress, n_done, len(futures), rows, t0, running)
+            if time.monotonic() - last_save > 5:
+                save(rows)
+                last_save = time.monotonic()
+        save(rows)
+        return rows
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _report(progress, done: int, total: int, rows: list[dict], t0: float, running: int) -> None:
+    failed = sum(r.get("status") not in ("ok", "recovered") for r in rows[-done:]) if done else 0
+    el = time.perf_counter() - t0
+    rate = done / el if el > 0 else 0.0
+    eta = (total - done) / rate if rate > 0 else math.inf
+    progress(f"{done}/{total} done, {failed} failed, {running} running, {rate:.2f} logs/s, "
+             f"ETA {'-' if not math.isfinite(eta) else f'{eta:.0f} s'}")
+
+
+def campaign_table(rows: list[dict], command: str) -> str:
+    """The summary on stdout: status counts; for calibrate, Δψ and V_f per log with their CIs,
+    grouped by vehicle and by (a0, Δa)."""
+    from collections import Counter
+
+    counts = Counter(r.get("status") for r in rows)
+    lines = [f"{len(rows)} log(s): " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items(), key=lambda x: -x[1]))]
+    if command == "calibrate":
+        groups: dict[tuple, list[dict]] = {}
+        for r in rows:
+            if r.get("delta_psi_deg") is None:
+                continue
+            groups.setdefault((r.get("log_vehicle") or "?", r.get("a0"), r.get("da")), []).append(r)
+        for (veh, a0, da), rs in sorted(groups.items(), key=lambda kv: (str(kv[0][0]), kv[0][1] or 0, kv[0][2] or 0)):
+            d = [r["delta_psi_deg"] for r in rs]
+            v = [r["v_f"] for r in rs]
+            mean_d, mean_v = sum(d) / len(d), sum(v) / len(v)
+            sd_d = (sum((x - mean_d) ** 2 for x in d) / (len(d) - 1)) ** 0.5 if len(d) > 1 else math.nan
+            lines.append(f"vehicle {veh}, a0 = {a0:g}, Δa = {da:g}: {len(rs)} log(s), Δψ {mean_d:.2f}° (sd {sd_d:.2f}), "
+                         f"V_f {100 * mean_v:.2f} cm/s")
+            for r in sorted(rs, key=lambda r: r["path"]):
+                lines.append(f"  {r['path']}: Δψ {r['delta_psi_deg']:.2f}° ({r.get('delta_psi_ci_deg_lo', math.nan):.2f} … "
+                             f"{r.get('delta_psi_ci_deg_hi', math.nan):.2f}), V_f {100 * r['v_f']:.2f} cm/s "
+                             f"({100 * r.get('v_f_ci_lo', math.nan):.2f} … {100 * r.get('v_f_ci_hi', math.nan):.2f})")
+    bad = [r for r in rows if r.get("status") not in ("ok", "recovered")]
+    for r in bad[:20]:
+        lines.append(f"  {r.get('status')}: {r['path']}: {str(r.get('message') or '')[:200]}")
+    if len(bad) > 20:
+        lines.append(f"  ... and {len(bad) - 20} more (see the summary's status and message columns)")
+    return "\n".join(lines)

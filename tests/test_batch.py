@@ -1,0 +1,171 @@
+"""`auv-replay batch` on Dask: a LocalCluster of 2 worker processes, the synchronous
+scheduler, and a real `dask scheduler` with `dask worker` processes started here on
+loopback; a worker killed mid-batch; bad and damaged logs in the batch; resume."""
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tests.conftest import run_cli
+
+SAMPLES = Path(__file__).resolve().parent.parent / "sample_logs"
+DASK = Path(sys.executable).parent / "dask"
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """Two trials, a homing log (no spiral: too little data for calibrate), split ROS 1
+    bags, a file that is no log and a truncated MCAP."""
+    d = tmp_path_factory.mktemp("campaign")
+    shutil.copy(SAMPLES / "trial.csv", d / "trial_a.csv")
+    (d / "day2").mkdir()
+    # the same trial, other bytes (a trailing blank line): another log to the summary
+    (d / "day2" / "trial_b.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n")
+    shutil.copy(SAMPLES / "incident.mcap", d / "day2" / "incident.mcap")
+    shutil.copytree(SAMPLES / "medusa_bag", d / "bags")
+    (d / "notes.mcap").write_bytes(b"not a log at all")
+    (d / "cut.mcap").write_bytes((SAMPLES / "incident.mcap").read_bytes()[:5000])
+    return d
+
+
+def _rows(path):
+    df = pd.read_parquet(path)
+    return {Path(p).name if "split" not in p else "bags": r for p, r in zip(df.path, df.to_dict("records"))}
+
+
+def _free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_a_local_cluster_runs_every_log_and_records_every_outcome(campaign, tmp_path):
+    out = tmp_path / "summary.parquet"
+    res = run_cli("batch", "calibrate", campaign, "-o", out, "--workers", "2", "--csv")
+    assert res.returncode == 0, res.stderr
+    rows = _rows(out)
+    assert set(rows) == {"trial_a.csv", "trial_b.csv", "incident.mcap", "bags", "notes.mcap", "cut.mcap"}
+    assert rows["trial_a.csv"]["status"] == "ok" and rows["trial_a.csv"]["exit_code"] == 0
+    assert rows["incident.mcap"]["status"] == "too little data" and rows["incident.mcap"]["exit_code"] == 3
+    assert rows["bags"]["status"] == "too little data"  # the split set is one log, a homing run
+    assert rows["notes.mcap"]["status"] == "bad input" and "MCAP" in rows["notes.mcap"]["message"]
+    assert rows["cut.mcap"]["status"] in ("bad input", "recovered")
+    assert rows["trial_a.csv"]["sha256"] == hashlib.sha256((campaign / "trial_a.csv").read_bytes()).hexdigest()
+    # every key of the command's own --json, flattened: the same numbers as one run of it
+    one = json.loads(run_cli("calibrate", campaign / "trial_a.csv", "--json").stdout)
+    assert rows["trial_a.csv"]["delta_psi_deg"] == one["delta_psi_deg"]
+    assert rows["trial_a.csv"]["delta_psi_ci_deg_lo"] == one["delta_psi_ci_deg"][0]
+    assert rows["trial_a.csv"]["log_format"] == "csv" and rows["trial_a.csv"]["log_utc_start"].startswith("2026-06-01")
+    assert rows["incident.mcap"]["log_vehicle"] == "medusa"
+    assert (tmp_path / "summary.csv").exists()
+    assert "vehicle ?, a0 = 45, Δa = 15: 2 log(s)" in res.stdout  # the campaign table, grouped
+    # resume: nothing to run again
+    again = run_cli("batch", "calibrate", campaign, "-o", out, "--workers", "2")
+    assert again.returncode == 0 and "all 6 log(s) already have a row (skipped 6)" in again.stderr
+    assert len(pd.read_parquet(out)) == 6
+
+
+def test_synchronous_gives_the_same_rows(campaign, tmp_path):
+    a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
+    assert run_cli("batch", "calibrate", campaign / "day2", "-o", a, "--scheduler", "synchronous").returncode == 0
+    assert run_cli("batch", "calibrate", campaign / "day2", "-o", b, "--workers", "2").returncode == 0
+    ra, rb = _rows(a), _rows(b)
+    assert set(ra) == set(rb)
+    for k in ra:
+        for col in ("status", "sha256", "delta_psi_deg", "v_f", "message"):
+            assert ra[k].get(col) == rb[k].get(col) or (pd.isna(ra[k].get(col)) and pd.isna(rb[k].get(col))), (k, col)
+
+
+def test_resume_runs_only_the_new_logs_and_other_options_run_again(campaign, tmp_path):
+    out = tmp_path / "s.parquet"
+    assert run_cli("batch", "calibrate", campaign / "trial_a.csv", "-o", out, "--scheduler", "synchronous").returncode == 0
+    res = run_cli("batch", "calibrate", campaign / "trial_a.csv", campaign / "day2", "-o", out, "--scheduler",
+                  "synchronous")
+    assert "2 log(s) to run, 1 skipped" in res.stderr and len(pd.read_parquet(out)) == 3
+    res = run_cli("batch", "calibrate", campaign / "trial_a.csv", "-o", out, "--scheduler", "synchronous",
+                  "--option=--axis", "--option=0")
+    assert "1 log(s) to run, 0 skipped" in res.stderr and len(pd.read_parquet(out)) == 4
+
+
+def test_a_run_past_its_timeout_is_killed_and_recorded(campaign, tmp_path):
+    out = tmp_path / "t.parquet"
+    res = run_cli("batch", "fit", campaign / "trial_a.csv", "-o", out, "--scheduler", "synchronous", "--timeout", "1")
+    assert res.returncode == 0
+    row = pd.read_parquet(out).iloc[0]
+    assert row.status == "timeout" and "1 s" in row.message
+
+
+def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(campaign, tmp_path):
+    port = _free_port()
+    procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    addr = f"tcp://127.0.0.1:{port}"
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen([str(DASK), "worker", addr, "--nthreads", "1", "--no-dashboard",
+                                           "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+
+        with Client(addr, timeout="30s") as client:
+            client.wait_for_workers(2, timeout=60)
+            # the same results as in-process, with the logs' bytes shipped to the workers
+            up = tmp_path / "up.parquet"
+            res = run_cli("batch", "calibrate", campaign / "day2", "-o", up, "--scheduler", addr, "--upload")
+            assert res.returncode == 0, res.stderr
+            sync = tmp_path / "sync.parquet"
+            run_cli("batch", "calibrate", campaign / "day2", "-o", sync, "--scheduler", "synchronous")
+            ru, rs = _rows(up), _rows(sync)
+            assert ru["trial_b.csv"]["delta_psi_deg"] == rs["trial_b.csv"]["delta_psi_deg"]
+            assert ru["incident.mcap"]["status"] == rs["incident.mcap"]["status"] == "too little data"
+            # a batch of fits (seconds each); one worker process is killed while it runs one
+            logs = tmp_path / "fits"
+            logs.mkdir()
+            for k in range(4):  # four logs (bytes differ by trailing blank lines)
+                (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
+            out = tmp_path / "fits.parquet"
+            proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
+                                     "--scheduler", addr], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            victim = None
+            for _ in range(200):  # until a worker is busy with a task
+                busy = [w for w, tasks in client.processing().items() if tasks]
+                if busy:
+                    victim = busy[0]
+                    break
+                time.sleep(0.05)
+            assert victim is not None
+            time.sleep(0.5)
+            pid = client.run(os.getpid, workers=[victim])[victim]
+            os.kill(pid, signal.SIGKILL)
+            stdout, stderr = proc.communicate(timeout=300)
+            assert proc.returncode == 0, stderr
+            df = pd.read_parquet(out)
+            assert len(df) == 4 and set(df.status) == {"ok"}, df[["path", "status", "message"]]
+    finally:
+        for p in procs[::-1]:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_bad_batch_input_is_one_line(tmp_path):
+    for args, msg in ((["calibrate", tmp_path, "-o", tmp_path / "x.txt"], ".parquet"),
+                      (["calibrate", tmp_path, "-o", tmp_path / "x.parquet"], "no logs found"),
+                      (["calibrate", SAMPLES / "trial.csv", "-o", tmp_path / "x.parquet", "--scheduler", "10.0.0.1"],
+                       "tcp://")):
+        res = run_cli("batch", *args)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and msg in res.stderr, res.stderr
