@@ -1118,6 +1118,149 @@ def batch(command, log_paths, output, also_csv, workers, scheduler, upload, uplo
     click.echo(f"wrote {out}" + (f" and {out.with_suffix('.csv')}" if also_csv else ""))
 
 
+def _range(text: str | None, option: str, scale: float = 1.0, default=(0.0, 0.0)) -> tuple[float, float]:
+    """'LO:HI' or a single value, times `scale`."""
+    if text is None:
+        return default
+    try:
+        parts = [float(x) for x in str(text).split(":")]
+        if len(parts) not in (1, 2) or not all(math.isfinite(v) for v in parts):
+            raise ValueError
+    except ValueError:
+        raise BadInputError(f"{option} {text!r}: expected LO:HI or one value") from None
+    lo, hi = (parts[0], parts[-1])
+    if hi < lo:
+        raise BadInputError(f"{option} {text!r}: HI below LO")
+    return lo * scale, hi * scale
+
+
+@cli.command()
+@verbosity
+@click.option("--model", "model_file", default=None, type=click.Path(), help="Vehicle model JSON (from fit -o), with its covariance.")
+@click.option("--vehicle", "vehicle_name", default=None, type=click.Choice(["medusa"]), help="A known vehicle instead.")
+@click.option("--param-sd", type=Num(0, 1, unit="fraction"), default=None, metavar="FRAC",
+              help="Relative sd of every parameter (instead of the model file's covariance).")
+@click.option("--a0", type=Num(0, 100, unit="%"), default=66.0, show_default=True, help="Homing law's mean command [%].")
+@click.option("--da", type=Num(0, 100, unit="%"), default=33.0, show_default=True, help="Switching amplitude [%].")
+@click.option("--dpsi", type=Num(-360, 360, unit="deg"), default=None,
+              help="The onboard Δψ̂ [deg] (default: the model's own Δψ at a0, Δa).")
+@click.option("--current-speed", default="0", show_default=True, metavar="LO:HI", help="Current speed [m/s], uniform.")
+@click.option("--current-dir", default="0:360", show_default=True, metavar="LO:HI", help="Current direction [deg, toward], uniform.")
+@click.option("--dpsi-error-sd", type=Num(0, 90, unit="deg"), default=0.0, show_default=True, help="Error of the onboard Δψ̂ [deg], normal.")
+@click.option("--start-distance", default="100", show_default=True, metavar="LO:HI", help="Start distance from the target [m].")
+@click.option("--start-heading", default="0:360", show_default=True, metavar="LO:HI", help="Start heading [deg].")
+@click.option("--controller-rate", default="10", show_default=True, help="Onboard controller rate [Hz] or 'continuous'.")
+@click.option("--n", "n_scenarios", type=Num(1, 1e8, integer=True), default=10000, show_default=True, help="Scenarios.")
+@click.option("--duration", type=Num(1, 1e6, unit="s"), default=2000.0, show_default=True, help="Seconds simulated each.")
+@click.option("--radius", type=Num(0, 1e5, open_lo=True, unit="m"), default=10.0, show_default=True, help="Home radius [m].")
+@click.option("--deadline", type=Num(0, 1e6, unit="s"), default=None, help="Home by then [s] (default: the duration).")
+@click.option("--seed", type=Num(0, 2**32 - 1, integer=True), default=0, show_default=True, help="Seed: the same on any number of workers.")
+@click.option("--block", type=Num(1, 100000, integer=True), default=500, show_default=True, help="Scenarios per Dask task.")
+@click.option("--workers", type=Num(1, 1024, integer=True), default=None, help="Local cluster's worker processes.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:8786|synchronous", help="An existing Dask scheduler, or 'synchronous'.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="OUT.parquet, one row per scenario.")
+@click.option("--plot", default=None, type=click.Path(dir_okay=False), help="Success map (.png/.svg/.pdf) over --map-x and --map-y.")
+@click.option("--map-x", default="current_speed", show_default=True, help="The success map's x input.")
+@click.option("--map-y", default="dpsi_error_deg", show_default=True, help="The success map's y input.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+def sweep(model_file, vehicle_name, param_sd, a0, da, dpsi, current_speed, current_dir, dpsi_error_sd, start_distance,
+          start_heading, controller_rate, n_scenarios, duration, radius, deadline, seed, block, workers, scheduler,
+          output, plot, map_x, map_y, as_json):
+    """Monte Carlo of the homing: how likely is the vehicle to get home, and how long will it take?"""
+    import pandas as pd
+
+    from sim import limit_cycle
+    from sim.montecarlo import SweepSpec, run_block, summary
+
+    from .io_util import atomic_path
+
+    if bool(model_file) == bool(vehicle_name):
+        raise BadInputError("sweep: give the vehicle's model with --model FILE.json (from fit -o) or --vehicle medusa")
+    spec_name = model_file or vehicle_name
+    params, _ = load_model(spec_name, "--model" if model_file else "--vehicle")
+    out, _ = check_output(output, (".parquet",), "-o")
+    if plot:
+        check_output(plot, (".png", ".svg", ".pdf"), "--plot")
+    cols = {"current_speed", "current_dir_deg", "dpsi_error_deg", "start_distance", "start_bearing_deg",
+            "start_heading_deg"}
+    for opt, v in (("--map-x", map_x), ("--map-y", map_y)):
+        if v not in cols:
+            raise BadInputError(f"{opt} {v}: not an input; inputs are {', '.join(sorted(cols))}")
+    if scheduler and scheduler != "synchronous" and not re.match(r"^(tcp|tls|ws|wss|inproc)://[^\s]+$", scheduler):
+        raise BadInputError(f"--scheduler {scheduler!r}: expected an address like tcp://10.0.0.5:8786, or 'synchronous'")
+    rate = _controller_rate(controller_rate)
+    if not a0 - da > 0 or a0 + da > 100:
+        raise BadInputError(f"--a0 {a0:g} --da {da:g}: the law needs a0 - Δa > 0 and a0 + Δa <= 100")
+    log_cov = _model_uncertainty(spec_name, "--model")[1] if param_sd is None else None
+    try:
+        lc = limit_cycle(params, a0, da, controller_rate=rate)
+    except (ArithmeticError, ValueError) as exc:
+        raise BadInputError(f"--a0 {a0:g} --da {da:g}: the model has no limit cycle there ({exc})") from None
+    spec = SweepSpec(params, a0, da, math.radians(dpsi) if dpsi is not None else lc.delta_psi,
+                     current_speed=_range(current_speed, "--current-speed"),
+                     current_dir=_range(current_dir, "--current-dir", math.pi / 180),
+                     dpsi_error_sd=math.radians(dpsi_error_sd),
+                     start_distance=_range(start_distance, "--start-distance"),
+                     start_heading=_range(start_heading, "--start-heading", math.pi / 180),
+                     duration=float(duration), radius=float(radius), deadline=deadline, controller_rate=rate,
+                     log_cov=log_cov, param_sd=float(param_sd or 0.0))
+    n, b = int(n_scenarios), int(block)
+    sizes = [min(b, n - k) for k in range(0, n, b)]
+    quiet = click.get_current_context().find_root().obj.get("quiet", False)
+    t0 = __import__("time").perf_counter()
+    if scheduler == "synchronous":
+        parts = [run_block(spec, int(seed), i, m) for i, m in enumerate(sizes)]
+    else:
+        from .batch import _client
+
+        client, cluster = _client(scheduler, int(workers) if workers else None, 0)
+        try:
+            if not quiet:
+                click.echo(f"auv-replay: sweep: {n:,} scenarios in {len(sizes)} blocks on "
+                           f"{len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s)"
+                           + (f"; dashboard {client.dashboard_link}" if client.dashboard_link else ""), err=True)
+            spec_f = client.scatter(spec, broadcast=True)
+            futs = client.map(run_block, [spec_f] * len(sizes), [int(seed)] * len(sizes), list(range(len(sizes))),
+                              sizes, pure=False, retries=1)
+            parts = client.gather(futs)
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    wall = __import__("time").perf_counter() - t0
+    table = pd.concat(parts, ignore_index=True)
+    with atomic_path(out) as tmp:
+        table.to_parquet(tmp, index=False)
+    summ = summary(table)
+    summ.update({"v_f": lc.v_f, "delta_psi_deg": math.degrees(lc.delta_psi), "onboard_dpsi_deg": math.degrees(spec.dpsi),
+                 "wall_s": wall, "simulated_s_per_s": n * float(duration) / wall if wall > 0 else None})
+    if plot:
+        from .report import success_map
+
+        fig = success_map(table, map_x, map_y, lc.v_f if map_x == "current_speed" else None)
+        with atomic_path(plot) as tmp:
+            fig.savefig(tmp, format=Path(plot).suffix[1:])
+    if as_json:
+        click.echo(dumps(summ))
+        return
+    lo, hi = summ["p_success_ci"]
+    q = summ["time_to_radius_quantiles_s"]
+    lines = [f"{n:,} scenarios of {duration:g} s (model's V_f {100 * lc.v_f:.2f} cm/s, Δψ {math.degrees(lc.delta_psi):.2f}°; "
+             f"onboard Δψ̂ {math.degrees(spec.dpsi):.2f}°) in {wall:.1f} s",
+             f"P(home: within {radius:g} m by {deadline or duration:g} s, and staying) = {summ['p_success']:.3f} "
+             f"(95 % CI {lo:.3f} … {hi:.3f})"]
+    if q:
+        lines.append(f"time to {radius:g} m: 5 % {q['0.05']:.0f} s, median {q['0.5']:.0f} s, 95 % {q['0.95']:.0f} s")
+    fq = summ["final_radius_quantiles_m"]
+    lines.append(f"final orbit radius: median {fq['0.5']:.1f} m, 95 % {fq['0.95']:.1f} m")
+    for w in summ["worst"][:3]:
+        lines.append(f"worst: block {w['block']} scenario {w['scenario']}: current {100 * w['current_speed']:.1f} cm/s "
+                     f"toward {w['current_dir_deg']:.0f}°, Δψ̂ error {w['dpsi_error_deg']:+.1f}°, "
+                     f"{w['distance_at_end_m']:.0f} m away at the end")
+    lines.append(f"wrote {out}" + (f" and {plot}" if plot else ""))
+    click.echo("\n".join(lines))
+
+
 def _rerun_exe() -> str | None:
     import shutil
 

@@ -544,3 +544,25 @@ def levels_figure(rows, rec=None):
                      fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def success_map(table, x: str, y: str, v_f: float | None = None, bins: int = 16):
+    """The share of scenarios that got home, binned over two inputs."""
+    plt = _mpl()
+    xs, ys = table[x].to_numpy(float), table[y].to_numpy(float)
+    ok = table.success.to_numpy(bool)
+    xe = np.linspace(xs.min(), xs.max() + 1e-12, bins + 1)
+    ye = np.linspace(ys.min(), ys.max() + 1e-12, bins + 1) if np.ptp(ys) > 0 else np.array([ys.min() - 0.5, ys.max() + 0.5])
+    tot, _, _ = np.histogram2d(xs, ys, [xe, ye])
+    good, _, _ = np.histogram2d(xs[ok], ys[ok], [xe, ye])
+    share = np.where(tot > 0, good / np.maximum(tot, 1), np.nan)
+    fig, ax = plt.subplots(figsize=(7, 5))
+    scale = 1 / v_f if v_f else 1.0
+    im = ax.pcolormesh(xe * scale, ye, share.T, cmap="RdYlGn", vmin=0, vmax=1, shading="flat")
+    fig.colorbar(im, ax=ax, label="share home")
+    ax.set_xlabel(f"{x} / V_f" if v_f else x)
+    ax.set_ylabel(y)
+    ax.set_title(f"{len(table):,} scenarios: share home over {x} and {y}")
+    ax.grid(False)
+    fig.tight_layout()
+    return fig

@@ -128,6 +128,12 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
             ru, rs = _rows(up), _rows(sync)
             assert ru["trial_b.csv"]["delta_psi_deg"] == rs["trial_b.csv"]["delta_psi_deg"]
             assert ru["incident.mcap"]["status"] == rs["incident.mcap"]["status"] == "too little data"
+            # a sweep on the same cluster: the table the synchronous scheduler makes
+            sw = ["sweep", "--vehicle", "medusa", "--current-speed", "0:0.1", "--n", "120", "--block", "40",
+                  "--duration", "600", "--seed", "3"]
+            assert run_cli(*sw, "--scheduler", addr, "-o", tmp_path / "sw1.parquet").returncode == 0
+            assert run_cli(*sw, "--scheduler", "synchronous", "-o", tmp_path / "sw2.parquet").returncode == 0
+            pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "sw1.parquet"), pd.read_parquet(tmp_path / "sw2.parquet"))
             # a batch of fits (seconds each); one worker process is killed while it runs one
             logs = tmp_path / "fits"
             logs.mkdir()

@@ -1,0 +1,61 @@
+"""`auv-replay sweep`: the Monte Carlo of the homing on Dask, checked against the paper's
+Example 5 (a current along East, start (-20, 20), heading 0, MEDUSA at a0 = 66, Δa = 33 with
+its own Δψ): currents of 0.1-0.7 V_f reach the target's neighbourhood, V_c = V_f does not."""
+import json
+
+import numpy as np
+import pandas as pd
+
+from sim import MEDUSA, limit_cycle
+from tests.conftest import run_cli
+
+V_F = limit_cycle(MEDUSA, 66, 33).v_f
+EXAMPLE5 = ["--vehicle", "medusa", "--a0", "66", "--da", "33", "--current-dir", "90", "--start-distance", "28.28",
+            "--start-heading", "0", "--duration", "3000", "--radius", "10"]
+
+
+def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path):
+    out = tmp_path / "sweep.parquet"
+    res = run_cli("sweep", *EXAMPLE5, "--current-speed", f"0:{1.3 * V_F}", "--n", "800", "--block", "200",
+                  "--workers", "2", "-o", out, "--json", "--plot", tmp_path / "map.png", "--map-y", "start_bearing_deg")
+    assert res.returncode == 0, res.stderr
+    summ = json.loads(res.stdout)
+    t = pd.read_parquet(out)
+    assert len(t) == 800 and summ["n"] == 800
+    ratio = t.current_speed / V_F
+    for lo, hi in ((0.05, 0.15), (0.35, 0.45), (0.65, 0.75)):  # 0.1, 0.4 and 0.7 V_f: home, every one
+        assert t[(ratio > lo) & (ratio < hi)].success.all()
+    assert t[(ratio > 0.98) & (ratio < 1.1)].success.mean() < 0.5  # V_c = V_f: not home
+    edges = np.arange(0.0, 1.3001, 0.05)
+    share = [t[(ratio >= a) & (ratio < b)].success.mean() for a, b in zip(edges[:-1], edges[1:])]
+    boundary = edges[int(np.argmax(np.array(share) < 0.5))]
+    assert 0.8 <= boundary <= 1.05, (boundary, share)
+    lo, hi = summ["p_success_ci"]
+    assert lo <= summ["p_success"] <= hi and summ["successes"] == int(t.success.sum())
+    assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_same_seed_gives_the_same_table_on_any_number_of_workers(tmp_path):
+    args = [*EXAMPLE5, "--current-speed", f"0:{V_F}", "--dpsi-error-sd", "10", "--n", "300", "--block", "70",
+            "--seed", "7", "--param-sd", "0.05"]
+    tables = []
+    for i, engine in enumerate((["--scheduler", "synchronous"], ["--workers", "1"], ["--workers", "2"])):
+        out = tmp_path / f"s{i}.parquet"
+        res = run_cli("sweep", *args, *engine, "-o", out)
+        assert res.returncode == 0, res.stderr
+        tables.append(pd.read_parquet(out))
+    for t in tables[1:]:
+        pd.testing.assert_frame_equal(t, tables[0], check_exact=True)
+    other = tmp_path / "other.parquet"
+    run_cli("sweep", *args[:-4], "--seed", "8", "--param-sd", "0.05", "--scheduler", "synchronous", "-o", other)
+    assert not pd.read_parquet(other).current_speed.equals(tables[0].current_speed)
+
+
+def test_bad_sweep_input_is_one_line(tmp_path):
+    for args, msg in ((["--vehicle", "medusa", "-o", tmp_path / "x.csv"], ".parquet"),
+                      (["--vehicle", "medusa", "--current-speed", "0.1:0.05", "-o", tmp_path / "x.parquet"], "HI below"),
+                      (["--vehicle", "medusa", "--map-x", "nope", "-o", tmp_path / "x.parquet"], "not an input"),
+                      (["-o", tmp_path / "x.parquet"], "--model")):
+        res = run_cli("sweep", *args)
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and msg in res.stderr, res.stderr
+    assert not list(tmp_path.iterdir())
