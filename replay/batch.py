@@ -251,8 +251,10 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: int):
     if scheduler:
         return Client(scheduler, timeout="20s"), None
     n = workers or os.cpu_count() or 1
+    # one core per worker process: numba's parallel batches inside a worker use one thread,
+    # so n workers never oversubscribe n cores
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           host="127.0.0.1", memory_limit=0, silence_logs=50)
+                           host="127.0.0.1", memory_limit=0, silence_logs=50, env={"NUMBA_NUM_THREADS": "1"})
     return Client(cluster), cluster
 
 
