@@ -104,7 +104,7 @@ def _parse_bytes(text: str) -> int:
 
 
 def run_task(command: str, unit: list[str], args: list[str], timeout: float, memory_limit: int,
-             upload: dict[str, bytes] | None = None, rrd_dir: str | None = None) -> dict:
+             upload: dict[str, bytes] | None = None, rrd_dir: str | None = None, report_dir: str | None = None) -> dict:
     """One log, on a worker: the command in a child process; returns the summary row's
     fields (never raises: every outcome is a row)."""
     t0 = time.perf_counter()
@@ -123,10 +123,12 @@ def run_task(command: str, unit: list[str], args: list[str], timeout: float, mem
             if not paths:
                 paths = [str(Path(tmp) / next(iter(upload)).split("/")[0])]
         extra = list(args)
+        stem = Path(unit[0]).name.replace(".", "_")
         if command == "replay":
-            stem = Path(unit[0]).name.replace(".", "_")
             out_dir = Path(rrd_dir) if rrd_dir else (Path(tmp) if tmp else Path(unit[0]).parent)
             extra += ["--rrd", str(out_dir / f"{stem}.rrd")]
+        if report_dir and command in ("calibrate", "replay"):
+            extra += ["--report", str(Path(report_dir) / f"{stem}.html")]
         cmd = [sys.executable, "-m", "replay.batch", command, *paths, *extra]
 
         def limits():  # in the child only: its address space, and a session of its own
@@ -260,7 +262,7 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: int):
 
 def run_batch(command: str, units: list[list[Path]], args: list[str], *, scheduler: str | None, workers: int | None,
               timeout: float, memory_limit: int, upload: bool, upload_max: int, rrd_dir: str | None,
-              old_rows: list[dict], save, progress) -> list[dict]:
+              old_rows: list[dict], save, progress, report_dir: str | None = None) -> list[dict]:
     """Run `command` over `units` on Dask. `old_rows` are the summary's rows so far (all of
     them are kept; a log whose SHA-256 already has a row with this command and these options
     is skipped); `save(rows)` is called with every row so far, at most every 5 s and at the
@@ -308,7 +310,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
     if scheduler == "synchronous":
         for i, (unit, sha) in enumerate(todo):
             rows.append(row_of(unit, sha, run_task(command, [str(p) for p in unit], args, timeout, memory_limit,
-                                                   None, rrd_dir)))
+                                                   None, rrd_dir, report_dir)))
             _report(progress, i + 1, len(todo), rows, t0, 0)
             if time.monotonic() - last_save > 5:
                 save(rows)
@@ -333,7 +335,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
                                                "wall_s": 0.0}))
                 continue
             fut = client.submit(run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir,
-                                key=f"auv-replay-{command}-{sha[:12]}-{key}", pure=False, retries=1)
+                                report_dir, key=f"auv-replay-{command}-{sha[:12]}-{key}", pure=False, retries=1)
             futures[fut] = (unit, sha)
         n_done = 0
         for fut in as_completed(list(futures)):

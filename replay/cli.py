@@ -1050,10 +1050,12 @@ def levels(model_file, vehicle_name, a0_spec, da_spec, controller_rate, samples,
 @click.option("--memory-limit", default="4GiB", show_default=True,
               help="Address-space cap of each log's run (0: none); over it, the run is recorded as 'memory'.")
 @click.option("--rrd-dir", default=None, type=click.Path(file_okay=False), help="replay: write the recordings here.")
+@click.option("--report-dir", default=None, type=click.Path(file_okay=False),
+              help="calibrate, replay: write each log's HTML report here (LOGNAME.html).")
 @click.option("--option", "cmd_options", multiple=True, metavar="ARG",
               help="An option passed to every run, e.g. --option=--vehicle --option=medusa.")
 def batch(command, log_paths, output, also_csv, workers, scheduler, upload, upload_limit, timeout, memory_limit, rrd_dir,
-          cmd_options):
+          report_dir, cmd_options):
     """Run calibrate, fit or replay over many logs on Dask: one row per log in OUT.parquet.
 
     Folders are searched for logs (.mcap, .bag and split sets, rosbag2 folders, .csv). By
@@ -1072,8 +1074,9 @@ def batch(command, log_paths, output, also_csv, workers, scheduler, upload, uplo
         mem, up_max = _parse_bytes(memory_limit), _parse_bytes(upload_limit)
     except ValueError as exc:
         raise BadInputError(f"--memory-limit/--upload-limit {exc}") from None
-    if rrd_dir and not Path(rrd_dir).is_dir():
-        raise BadInputError(f"--rrd-dir {rrd_dir}: no such folder")
+    for opt, folder in (("--rrd-dir", rrd_dir), ("--report-dir", report_dir)):
+        if folder and not Path(folder).is_dir():
+            raise BadInputError(f"{opt} {folder}: no such folder")
     if scheduler and scheduler != "synchronous" and not re.match(r"^(tcp|tls|ws|wss|inproc)://[^\s]+$", scheduler):
         raise BadInputError(f"--scheduler {scheduler!r}: expected a Dask scheduler address like tcp://10.0.0.5:8786, "
                             "or 'synchronous'")
@@ -1110,7 +1113,8 @@ def batch(command, log_paths, output, also_csv, workers, scheduler, upload, uplo
     try:
         rows = run_batch(command, units, args, scheduler=scheduler, workers=int(workers) if workers else None,
                          timeout=float(timeout), memory_limit=mem, upload=upload, upload_max=up_max, rrd_dir=rrd_dir,
-                         old_rows=old_rows, save=save, progress=progress)
+                         old_rows=old_rows, save=save, progress=progress,
+                         report_dir=str(Path(report_dir).resolve()) if report_dir else None)
     except (OSError, socket.timeout, TimeoutError) as exc:
         raise BadInputError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc}); start one with "
                             "`dask scheduler`, or leave --scheduler out for a local cluster") from None

@@ -175,3 +175,16 @@ def test_bad_batch_input_is_one_line(tmp_path):
                        "tcp://")):
         res = run_cli("batch", *args)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and msg in res.stderr, res.stderr
+
+
+def test_batch_replay_writes_each_recording_and_report(tmp_path):
+    rrd, rep = tmp_path / "rrd", tmp_path / "reports"
+    rrd.mkdir()
+    rep.mkdir()
+    out = tmp_path / "r.parquet"
+    res = run_cli("batch", "replay", SAMPLES / "incident.mcap", "-o", out, "--scheduler", "synchronous",
+                  "--rrd-dir", rrd, "--report-dir", rep, "--option=--vehicle", "--option=medusa")
+    assert res.returncode == 0, res.stderr
+    row = pd.read_parquet(out).iloc[0]
+    assert row.status == "ok" and row.controller_a0 == 66 and row.logged_time_to_radius_s > 0
+    assert (rrd / "incident_mcap.rrd").stat().st_size > 100_000 and (rep / "incident_mcap.html").exists()
