@@ -154,9 +154,9 @@ def run_task(command: str, unit: list[str], args: list[str], timeout: float, mem
         err = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
         code = res.returncode
         status = STATUS_BY_EXIT.get(code, "internal")
-        message = re.sub(r"^auv-replay: (error|ERROR|WARNING): ", "", err[-1]) if err and code != 0 else ""
+        message = re.sub(r"^auv-replay: (error|internal error|ERROR|WARNING): ", "", err[-1]) if err and code != 0 else ""
         out_of_memory = any(s in res.stderr for s in ("MemoryError", "std::bad_alloc", "into memory",
-                                                         "Cannot allocate memory"))
+                                                         "Cannot allocate memory", "failed to map segment"))
         if code < 0 or (out_of_memory and memory_limit > 0):
             status = "memory" if out_of_memory or code == -9 else f"signal {-code}"
             message = (f"over the --memory-limit of {memory_limit / 2**30:.2f} GiB ({message})" if status == "memory"
@@ -292,7 +292,6 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
         return rows
     progress(f"{len(todo)} log(s) to run, {skipped} skipped (already in the summary with these options)")
     t0 = time.perf_counter()
-    last_save = time.monotonic()
 
     def payload(unit):
         if not upload:
@@ -307,6 +306,18 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
             raise ValueError(f"{unit_label(unit)}: larger than the --upload limit of {upload_max / 2**20:.0f} MiB")
         return files
 
+    try:
+        return _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save,
+                    progress, payload, row_of, t0)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the rows so far are saved, a rerun resumes from them
+        save(rows)
+        progress(f"interrupted: {len(rows) - len(old_rows)} new row(s) saved; run the same command again to resume")
+        raise
+
+
+def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save, progress,
+         payload, row_of, t0):
+    last_save = time.monotonic()
     if scheduler == "synchronous":
         for i, (unit, sha) in enumerate(todo):
             rows.append(row_of(unit, sha, run_task(command, [str(p) for p in unit], args, timeout, memory_limit,

@@ -188,3 +188,35 @@ def test_batch_replay_writes_each_recording_and_report(tmp_path):
     row = pd.read_parquet(out).iloc[0]
     assert row.status == "ok" and row.controller_a0 == 66 and row.logged_time_to_radius_s > 0
     assert (rrd / "incident_mcap.rrd").stat().st_size > 100_000 and (rep / "incident_mcap.html").exists()
+
+
+def test_a_run_over_its_memory_cap_is_a_row_not_the_end(campaign, tmp_path):
+    out = tmp_path / "m.parquet"
+    res = run_cli("batch", "calibrate", campaign / "trial_a.csv", "-o", out, "--scheduler", "synchronous",
+                  "--memory-limit", "300MiB")
+    assert res.returncode == 0
+    row = pd.read_parquet(out).iloc[0]
+    assert row.status == "memory" and "memory-limit" in row.message
+
+
+def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for k in range(4):
+        (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
+    out = tmp_path / "fits.parquet"
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
+                             "--scheduler", "synchronous"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for _ in range(600):  # until the first fit is done
+        time.sleep(0.1)
+        if out.exists():
+            break
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "saved" in err
+    done = len(pd.read_parquet(out))
+    assert 1 <= done < 4
+    res = run_cli("batch", "fit", logs, "-o", out, "--scheduler", "synchronous")
+    assert res.returncode == 0 and f"{4 - done} log(s) to run, {done} skipped" in res.stderr
+    assert len(pd.read_parquet(out)) == 4 and set(pd.read_parquet(out).status) == {"ok"}
