@@ -36,58 +36,68 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--duration", type=float, default=2000.0)
     ap.add_argument("--block", type=int, default=500)
+    ap.add_argument("--only", choices=["batch", "sweep"], default=None)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        logs = d / "logs"
-        logs.mkdir()
-        data = (ROOT / "sample_logs" / "trial.csv").read_bytes()
-        for k in range(a.logs):  # each its own bytes (a trailing blank line per k)
-            (logs / f"trial_{k:03d}.csv").write_bytes(data + b"\n" * k)
-        from estimators.calibrate import calibrate
-        from replay.logs import read_log
+        if a.only != "sweep":
+            bench_batch(a, d)
+        if a.only != "batch":
+            bench_sweep(a)
 
+
+def bench_batch(a, d: Path) -> None:
+    logs = d / "logs"
+    logs.mkdir()
+    data = (ROOT / "sample_logs" / "trial.csv").read_bytes()
+    for k in range(a.logs):  # each its own bytes (a trailing blank line per k)
+        (logs / f"trial_{k:03d}.csv").write_bytes(data + b"\n" * k)
+    from estimators.calibrate import calibrate
+    from replay.logs import read_log
+
+    t0 = time.perf_counter()
+    for f in sorted(logs.iterdir()):
+        calibrate(read_log(f))
+    t_pure = time.perf_counter() - t0
+    t_seq = cli("batch", "calibrate", logs, "-o", d / "seq.parquet", "--scheduler", "synchronous")
+    t_dask = cli("batch", "calibrate", logs, "-o", d / "dask.parquet", "--workers", "2")
+    print(f"batch calibrate of {a.logs} logs: Dask 2 workers {t_dask:.1f} s, sequential loop {t_seq:.1f} s: "
+          f"{t_seq / t_dask:.2f}x (goal near 2x); the pure functions in one process {t_pure:.1f} s, so each task "
+          f"costs {(t_seq - t_pure) / a.logs * 1e3:.0f} ms of child start and imports")
+    shutil.rmtree(logs)
+
+
+def bench_sweep(a) -> None:
+    from sim import MEDUSA, limit_cycle
+    from sim.montecarlo import SweepSpec, run_block
+
+    lc = limit_cycle(MEDUSA, 66, 33)
+    spec = SweepSpec(MEDUSA, 66, 33, lc.delta_psi, current_speed=(0.0, 0.05), duration=a.duration,
+                     start_distance=(50.0, 500.0))
+    run_block(spec, 0, 0, 8)  # compile
+    n_local = max(a.block, a.n // 10)  # a tenth is enough to time the in-process rate
+    t0 = time.perf_counter()
+    for i, k in enumerate(range(0, n_local, a.block)):
+        run_block(spec, 1, i, min(a.block, n_local - k))
+    rate_local = n_local * a.duration / (time.perf_counter() - t0)
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      memory_limit=0, silence_logs=50, env={"NUMBA_NUM_THREADS": "1"}) as cluster, \
+            Client(cluster) as client:
+        client.run(run_block, spec, 0, 0, 8)  # compile on the workers
+        sizes = [min(a.block, a.n - k) for k in range(0, a.n, a.block)]
         t0 = time.perf_counter()
-        for f in sorted(logs.iterdir()):
-            calibrate(read_log(f))
-        t_pure = time.perf_counter() - t0
-        t_seq = cli("batch", "calibrate", logs, "-o", d / "seq.parquet", "--scheduler", "synchronous")
-        t_dask = cli("batch", "calibrate", logs, "-o", d / "dask.parquet", "--workers", "2")
-        print(f"batch calibrate of {a.logs} logs: Dask 2 workers {t_dask:.1f} s, sequential loop {t_seq:.1f} s: "
-              f"{t_seq / t_dask:.2f}x (goal near 2x); the pure functions in one process {t_pure:.1f} s, so each task "
-              f"costs {(t_seq - t_pure) / a.logs * 1e3:.0f} ms of child start and imports")
-        shutil.rmtree(logs)
-
-        from sim import MEDUSA, limit_cycle
-        from sim.montecarlo import SweepSpec, run_block
-
-        lc = limit_cycle(MEDUSA, 66, 33)
-        spec = SweepSpec(MEDUSA, 66, 33, lc.delta_psi, current_speed=(0.0, 0.05), duration=a.duration,
-                         start_distance=(50.0, 500.0))
-        run_block(spec, 0, 0, 8)  # compile
-        n_local = max(a.block, a.n // 10)  # a tenth is enough to time the in-process rate
-        t0 = time.perf_counter()
-        for i, k in enumerate(range(0, n_local, a.block)):
-            run_block(spec, 1, i, min(a.block, n_local - k))
-        rate_local = n_local * a.duration / (time.perf_counter() - t0)
-        from distributed import Client, LocalCluster
-
-        with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                          memory_limit=0, silence_logs=50, env={"NUMBA_NUM_THREADS": "1"}) as cluster, \
-                Client(cluster) as client:
-            client.run(run_block, spec, 0, 0, 8)  # compile on the workers
-            sizes = [min(a.block, a.n - k) for k in range(0, a.n, a.block)]
-            t0 = time.perf_counter()
-            futs = client.map(run_block, [spec] * len(sizes), [2] * len(sizes), list(range(len(sizes))), sizes,
-                              pure=False)
-            n_rows = sum(len(t) for t in client.gather(futs))
-            wall = time.perf_counter() - t0
-            peak = client.run(lambda: next(int(ln.split()[1]) for ln in open("/proc/self/status")
-                                           if ln.startswith("VmHWM")) / 1024)
-        rate_dask = n_rows * a.duration / wall
-        print(f"sweep of {n_rows:,} scenarios x {a.duration:g} s: Dask 2 workers {rate_dask / 1e6:.2f} M simulated s/s "
-              f"({wall:.0f} s), in process {rate_local / 1e6:.2f} M s/s (on {n_local:,}): {rate_dask / rate_local:.0%} of "
-              f"in-process (goal >= 80 %); peak memory per worker {', '.join(f'{v:.0f}' for v in peak.values())} MiB")
+        futs = client.map(run_block, [spec] * len(sizes), [2] * len(sizes), list(range(len(sizes))), sizes,
+                          pure=False)
+        n_rows = sum(len(t) for t in client.gather(futs))
+        wall = time.perf_counter() - t0
+        peak = client.run(lambda: next(int(ln.split()[1]) for ln in open("/proc/self/status")
+                                       if ln.startswith("VmHWM")) / 1024)
+    rate_dask = n_rows * a.duration / wall
+    print(f"sweep of {n_rows:,} scenarios x {a.duration:g} s: Dask 2 workers {rate_dask / 1e6:.2f} M simulated s/s "
+          f"({wall:.0f} s), in process {rate_local / 1e6:.2f} M s/s (on {n_local:,}): {rate_dask / rate_local:.0%} of "
+          f"in-process (goal >= 80 %); peak memory per worker {', '.join(f'{v:.0f}' for v in peak.values())} MiB")
 
 
 if __name__ == "__main__":
