@@ -317,6 +317,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
 
 def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save, progress,
          payload, row_of, t0):
+    key = options_key(command, args)
     last_save = time.monotonic()
     if scheduler == "synchronous":
         for i, (unit, sha) in enumerate(todo):
