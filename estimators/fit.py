@@ -25,7 +25,7 @@ from sim import MEDUSA, PARAM_NAMES, CommandLaw, Scenario, VehicleParams, equili
 from .current import constant_phases, current_from_circles
 from .errors import EstimationError, TooLittleData
 from .smoothing import savgol
-from .spiral import command_levels, wrap
+from .spiral import command_levels
 
 # Free parameters of the output-error step, as logs of their magnitudes.
 FREE = ("m_u", "m_v", "m_r", "X_u", "X_uu", "Y_v", "Y_vv", "N_r", "N_rr", "L")
