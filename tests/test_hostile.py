@@ -374,8 +374,8 @@ def test_the_canonical_tables_peak_is_under_300_bytes_a_row_plus_a_chunk(tmp_pat
     assert len(df) > 75_000
     from replay.logs.mcaplog import GROUP_BYTES
 
-    # chunks are decoded in groups of up to GROUP_BYTES (1 MiB) inflated: that, or one chunk
-    assert peak < 300 * len(df) + max(largest, GROUP_BYTES) + largest, (peak / len(df), largest)
+    # chunks are decoded in groups of up to GROUP_BYTES (1 MiB) inflated, or one larger chunk alone
+    assert peak < 300 * len(df) + max(largest, GROUP_BYTES), (peak / len(df), largest)
 
 
 def test_a_raw_python_warning_becomes_one_of_our_warning_lines(tmp_path):

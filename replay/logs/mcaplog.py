@@ -14,7 +14,11 @@ import json
 import mmap
 import os
 import struct
-import zlib
+
+try:  # ISA-L's CRC-32: the same value as zlib's at about 4x the speed (5.5 against 1.5 GB/s here)
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib is the fallback
+    from zlib import crc32
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -328,7 +332,7 @@ def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> np.ndarray | None:
             data = inflate(ref.compression, raw, ref.uncompressed_size, partial=True)
             return np.frombuffer(data, dtype=np.uint8)
         data = inflate(ref.compression, raw, ref.uncompressed_size)
-        if ref.crc and zlib.crc32(data) != ref.crc:
+        if ref.crc and crc32(data) != ref.crc:
             raise ValueError("CRC mismatch")
     except Exception as exc:  # zstd/lz4 errors, CRC mismatch: the chunk is lost, the rest is not
         rec.dropped_chunks += 1
@@ -519,11 +523,11 @@ class McapLog:
             if ref.truncated:
                 rec.salvaged_messages += int(np.count_nonzero(keep))
             if keep.any():
+                if group and group_bytes + data.size > GROUP_BYTES:
+                    flush()  # before, so a large chunk goes alone, uncopied (it is a view of the file)
                 group.append((data, offs[keep], lens[keep], ch_arr[keep], times[keep]))
                 group_bytes += data.size
             del data
-            if group_bytes >= GROUP_BYTES:
-                flush()
         flush()
         for ch, lt, o, n in self.scan.loose:
             if ch in chans:

@@ -299,7 +299,9 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
             ok = np.isfinite(v)
             v = v.copy()
             v[ok] = np.unwrap(v[ok])
-        if name in HELD:
+        if st.t_ns.size == t_base.size and (st.t_ns is t_base or np.array_equal(st.t_ns, t_base)):
+            cols[name] = v  # the timeline is this stream's own clock: its values, as they are
+        elif name in HELD:
             cols[name] = _held_values(st.t_ns, v, t_base, max_gap_ns)
         else:
             cols[name] = _interp_with_gaps(st.t_ns, v, t_base, max_gap_ns)
