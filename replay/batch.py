@@ -62,14 +62,15 @@ def find_logs(paths) -> list[list[Path]]:
 
 def unit_sha256(unit: list[Path]) -> str:
     """SHA-256 of a log: of its one file, or of its files' digests in order."""
-    from .report import log_files, sha256_file
+    from .logs.table import sha256
+    from .report import log_files
 
     files = log_files(unit)
     if len(files) == 1:
-        return sha256_file(files[0])
+        return sha256(files[0])
     h = hashlib.sha256()
     for f in files:
-        h.update(f.name.encode() + b"\0" + sha256_file(f).encode())
+        h.update(f.name.encode() + b"\0" + sha256(f).encode())
     return h.hexdigest()
 
 

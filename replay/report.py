@@ -7,7 +7,6 @@ are salted with a constant and the PDF carries no creation date.
 """
 from __future__ import annotations
 
-import hashlib
 import html
 import io
 import math
@@ -34,14 +33,6 @@ class Provenance:
     recovery: str | None = None
 
 
-def sha256_file(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(block), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def log_files(paths) -> list[Path]:
     """The files a log is made of: the files given, and every file inside a folder given
     (a rosbag2 folder, a set of split bags), in name order."""
@@ -54,7 +45,11 @@ def log_files(paths) -> list[Path]:
 def provenance(paths, df, fmt: str, command: str) -> Provenance:
     from . import __version__
 
-    files = [(str(p), p.stat().st_size, sha256_file(p)) for p in log_files(paths)]
+    from .logs.table import sha256
+
+    # the digests ingest already made (hashed while it parsed), the rest (a folder's other files) here
+    known = {s_["path"]: s_["sha256"] for s_ in (df.attrs or {}).get("sources") or [] if s_.get("sha256")}
+    files = [(str(p), p.stat().st_size, known.get(str(p)) or sha256(p)) for p in log_files(paths)]
     start = (df.attrs or {}).get("start_utc_ns")
     t = df.t.to_numpy(float) if len(df) else np.zeros(1)
     dur = float(t[-1] - t[0])

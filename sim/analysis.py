@@ -140,19 +140,8 @@ def limit_cycle(
     y_up = np.asarray(ev["y"])[up]
     if t_up.size < 6:
         raise ArithmeticError(f"law (11) produced only {t_up.size} up-switches in {duration:.0f} s")
-    periods = np.diff(t_up)
-    late = periods[periods.size // 2:]
-    if controller_rate is None:  # a true periodic orbit: every period the same
-        settled = float(np.median(late))
-        bad = np.nonzero(np.abs(periods - settled) > 1e-5 * settled)[0]
-    else:
-        # Switching on controller ticks, the orbit is periodic only up to the ticks, and a
-        # fast yaw response can spread the periods over several ticks (13.2, 13.2, 13.5 s,
-        # ...): settled means inside the band the late periods span, give or take a tick.
-        tick = 1.0 / controller_rate + 1e-9
-        bad = np.nonzero((periods < late.min() - tick) | (periods > late.max() + tick))[0]
-    i0 = int(bad[-1]) + 1 if bad.size else 0
-    if t_up.size - 1 - i0 < 3:
+    i0 = _settled_from(t_up, controller_rate)
+    if i0 is None:
         raise ArithmeticError("law (11) did not settle into a limit cycle")
     span = t_up[-1] - t_up[i0]
     v_xf = (x_up[-1] - x_up[i0]) / span
@@ -218,15 +207,19 @@ class CycleSummary:
 
 
 def _settled_from(t_up: np.ndarray, controller_rate: float | None) -> int | None:
-    """Index of the first up-switch after which every period is settled (limit_cycle's rule)."""
+    """Index of the first up-switch after which every period is settled, or None when fewer
+    than 3 settled periods follow (or fewer than 6 up-switches)."""
     if t_up.size < 6:
         return None
     periods = np.diff(t_up)
     late = periods[periods.size // 2:]
-    if controller_rate is None:
+    if controller_rate is None:  # a true periodic orbit: every period the same
         settled = float(np.median(late))
         bad = np.nonzero(np.abs(periods - settled) > 1e-5 * settled)[0]
     else:
+        # Switching on controller ticks, the orbit is periodic only up to the ticks, and a
+        # fast yaw response can spread the periods over several ticks (13.2, 13.2, 13.5 s,
+        # ...): settled means inside the band the late periods span, give or take a tick.
         tick = 1.0 / controller_rate + 1e-9
         bad = np.nonzero((periods < late.min() - tick) | (periods > late.max() + tick))[0]
     i0 = int(bad[-1]) + 1 if bad.size else 0
