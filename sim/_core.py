@@ -66,8 +66,7 @@ def _rotate(c, s, d):
     return c * cd - s * sd, s * cd + c * sd
 
 
-@njit(cache=True, inline="always")
-def _rk4(p, st, c0, s0, h, F, tau, cn, ce, out):
+def _rk4_step(p, st, c0, s0, h, F, tau, cn, ce, out):
     """One RK4 step of length h from state st, whose heading has cosine c0 and sine s0."""
     u, v, r = st[3], st[4], st[5]
     hh = 0.5 * h
@@ -90,7 +89,16 @@ def _rk4(p, st, c0, s0, h, F, tau, cn, ce, out):
     out[5] = st[5] + h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
 
 
-@njit(cache=True, inline="always")
+# The step on the integrator's main path is inlined into run_one at numba's IR level (a
+# quarter of a batch's time); the two steps of event location are plain calls. Inlining
+# every helper at every call site doubled the first run's compile (17.8 s against 10.8 s
+# here) for no speed; LLVM's own inliner takes the small helpers. Inlining moves no
+# arithmetic, so the results are the same bits.
+_rk4 = njit(cache=True)(_rk4_step)
+_rk4_hot = njit(inline="always")(_rk4_step)
+
+
+@njit(cache=True)
 def _switch_fn(code, lp, cl, sl, st, c, s):
     """sin(psi - sigma) for law (22); sin(psi + dpsi - psi_r(x, y)) for law (23)-(24).
 
@@ -109,12 +117,12 @@ def _switch_fn(code, lp, cl, sl, st, c, s):
     return (sp * dx - cp * dy) / math.sqrt(d2)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _switch_at(code, lp, cl, sl, st):
     return _switch_fn(code, lp, cl, sl, st, math.cos(st[2]), math.sin(st[2]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _clip(a):
     if a > 100.0:
         return 100.0
@@ -123,12 +131,12 @@ def _clip(a):
     return a
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _wrap(a):
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _record(ev, k, t, s, mode):
     """Store switch event k (time, position, heading, new level); False when the buffer is full."""
     if k >= ev.shape[0]:
@@ -270,7 +278,7 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
         fs = p[_K] * abs(as_) * as_
         F = fp + fs
         tau = p[_L] * (fp - fs)
-        _rk4(p, s, c0, s0_, h, F, tau, cn, ce, tmp)
+        _rk4_hot(p, s, c0, s0_, h, F, tau, cn, ce, tmp)
         if continuous and has_mode:
             g1 = _switch_at(code, lp, cl, sl_, tmp)
             crossed = (g1 >= 0.0) != (mode > 0.0)
