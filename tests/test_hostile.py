@@ -181,6 +181,94 @@ def test_an_mcap_bomb_is_dropped_in_bounded_memory(bombs, tmp_path, case):
     assert "no navigation data" in err or "dropped" in err, err
 
 
+def _mcap_storage_bag(folder: Path, compression=None) -> Path:
+    """A rosbag2 folder with MCAP storage from rosbags' Writer: 50 odometry messages."""
+    from rosbags.rosbag2 import CompressionFormat, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    w = Writer(folder, version=8, storage_plugin=StoragePlugin.MCAP)
+    if compression is not None:
+        w.set_compression(compression, CompressionFormat.ZSTD)
+    with w:
+        c = w.add_connection("/medusa/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        for i in range(50):
+            t = 1_780_308_000_000_000_000 + i * 100_000_000
+            m = T["nav_msgs/msg/Odometry"](
+                header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                                                frame_id="odom"), child_frame_id="base_link",
+                pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
+                    position=T["geometry_msgs/msg/Point"](x=0.0, y=0.1 * i, z=0.0),
+                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)), covariance=np.zeros(36)),
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
+                    linear=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                    angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)), covariance=np.zeros(36)))
+            w.write(c, t, ts.serialize_cdr(m, "nav_msgs/msg/Odometry"))
+    return folder
+
+
+def test_rosbag2_mcap_storage_bombs_stay_bounded(bombs, tmp_path):
+    """rosbag2 with MCAP storage, read by rosbags before, inflated without bound (a 101 KB
+    storage file took 6.1 GB). Now: the storage file is a chunk bomb, a message is a bomb,
+    4,000 small message bombs add up to 4 GiB, a per-file bomb: each in bounded memory, the
+    messages that are whole kept, no temporary file left."""
+    import glob
+    import tempfile
+
+    import zstandard
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from rosbags.rosbag2 import CompressionMode
+
+    # the chunk bomb as the bag's storage file
+    bag = _mcap_storage_bag(tmp_path / "chunk_bomb")
+    storage = next(bag.glob("*.mcap"))
+    shutil.copyfile(bombs["zstd declaring 10 GiB"], storage)
+    rc, err, peak = run_bounded(["info", bag], tmp_path)
+    assert peak < PEAK_LIMIT_MB and rc in (0, 2) and "Traceback" not in err, (peak, err)
+    assert "dropped" in err or "no navigation data" in err, err
+    # compressed per message: the bag rewritten by mcap's Writer with bombs for messages
+    good = _mcap_storage_bag(tmp_path / "per_message", CompressionMode.MESSAGE)
+    one_gib = zeros_compressed("zstd", 1 << 30)
+    one_mib = zstandard.ZstdCompressor().compress(bytes(1 << 20))
+    for name, bad in (("one", {7: one_gib}), ("many", {k: one_mib for k in range(50, 4050)})):
+        folder = tmp_path / f"bomb_{name}"
+        shutil.copytree(good, folder)
+        path = next(folder.glob("*.mcap"))
+        with open(next(good.glob("*.mcap")), "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            msgs = [(m.channel_id, m.log_time, m.data) for _, _, m in reader.iter_messages()]
+        with open(path, "wb") as f:
+            w = Writer(f)
+            w.start("ros2", "rosbags")
+            for sch in summary.schemas.values():
+                w.register_schema(sch.name, sch.encoding, sch.data)
+            for ch in summary.channels.values():
+                w.register_channel(ch.topic, ch.message_encoding, ch.schema_id)
+            for k, (cid, t, data) in enumerate(msgs):
+                w.add_message(cid, log_time=t, data=bad.get(k, data), publish_time=t)
+            for k in sorted(x for x in bad if x >= len(msgs)):  # more messages, each a bomb
+                w.add_message(cid, log_time=msgs[-1][1] + k, data=bad[k], publish_time=msgs[-1][1] + k)
+            w.finish()
+        rc, err, peak = run_bounded(["ingest", folder, "-o", tmp_path / f"{name}.csv"], tmp_path)
+        assert peak < PEAK_LIMIT_MB and rc == 0 and "Traceback" not in err, (name, peak, err)
+        rows = len((tmp_path / f"{name}.csv").read_text().splitlines()) - 1
+        assert rows == (49 if name == "one" else 50), (name, rows)
+    # compressed per file: the file a bomb; refused, nothing left in the temporary folder
+    folder = tmp_path / "bomb_file"
+    src = _mcap_storage_bag(tmp_path / "src_file", CompressionMode.FILE)
+    shutil.copytree(src, folder)
+    next(folder.glob("*.zstd")).write_bytes(one_gib)
+    before = set(glob.glob(tempfile.gettempdir() + "/auv-replay-rosbag2.*"))
+    rc, err, peak = run_bounded(["info", folder], tmp_path)
+    assert peak < PEAK_LIMIT_MB and rc == 2 and len(err.strip().splitlines()) == 1, (peak, err)
+    assert set(glob.glob(tempfile.gettempdir() + "/auv-replay-rosbag2.*")) == before
+    rc, err, _ = run_bounded(["info", src], tmp_path)
+    assert rc == 0, err
+
+
 def official_bag(path: Path) -> None:
     """A ROS 1 bag from rosbags' Writer with bz2 chunks of random Float64 values."""
     from rosbags.rosbag1 import Writer
@@ -286,7 +374,9 @@ def small_tmpfs(tmp_path):
 
 def test_a_full_disk_is_one_line_and_leaves_nothing(small_tmpfs, tmp_path):
     """Before: exit 0, 'wrote …', and a file rerun could not read ('Missing RRD footer')."""
-    res = cli("replay", SAMPLES / "incident.mcap", "--rrd", small_tmpfs / "x.rrd", cwd=tmp_path, timeout=300)
+    # the model is given (no fit): the test is of the recording's write
+    res = cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", small_tmpfs / "x.rrd", cwd=tmp_path,
+              timeout=300)
     assert res.returncode == 2, res.stderr
     assert "no space left" in res.stderr and "x.rrd" in res.stderr and "Traceback" not in res.stderr
     assert [ln for ln in res.stderr.splitlines() if not ln.startswith("auv-replay: [")] == \
@@ -312,7 +402,7 @@ def test_a_read_only_folder_is_refused_before_the_work(tmp_path):
 
 def test_the_recording_is_whole_under_its_final_name(tmp_path):
     rrd = tmp_path / "r.rrd"
-    res = cli("replay", SAMPLES / "incident.mcap", "--rrd", rrd, cwd=tmp_path, timeout=300)
+    res = cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", rrd, cwd=tmp_path, timeout=300)
     assert res.returncode == 0, res.stderr
     verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
                             capture_output=True, text=True, timeout=120)

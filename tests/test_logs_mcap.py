@@ -254,14 +254,16 @@ def test_a_log_without_navigation_names_its_topics(tmp_path):
 def small_chunked_log(path, truth, sensed, chunk_seconds=5.0):
     from replay.logs.writer import MissionLogWriter
 
+    c = sensed["compass"]
+    # the truth's columns taken out once: a DataFrame column read copies the frame's attrs
+    tt, tx, ty, tap = (truth[k].to_numpy() for k in ("t", "x", "y", "a_p"))
+    ct = c.t.to_numpy()
+    xs, ys, aps = np.interp(ct, tt, tx), np.interp(ct, tt, ty), np.interp(ct, tt, tap)
     with MissionLogWriter(path, origin=ORIGIN, chunk_seconds=chunk_seconds) as w:
-        c = sensed["compass"]
-        for t, psi, r in zip(c.t, c.psi, c.r):
+        for t, psi, r, x, y, ap in zip(ct, c.psi.to_numpy(), c.r.to_numpy(), xs, ys, aps):
             t_ns = START_NS + int(t * 1e9)
-            x = float(np.interp(t, truth.t, truth.x))
-            y = float(np.interp(t, truth.t, truth.y))
-            w.odometry(t_ns, x, y, psi, r=r)
-            w.thrusters(t_ns, float(np.interp(t, truth.t, truth.a_p)), 0.0)
+            w.odometry(t_ns, float(x), float(y), psi, r=r)
+            w.thrusters(t_ns, float(ap), 0.0)
 
 
 def test_a_truncated_file_is_recovered_up_to_the_cut(tmp_path, homing_truth, homing_sensed):

@@ -30,7 +30,7 @@ def test_a_file_name_with_dollars_makes_its_pdf_report(tmp_path):
     log = tmp_path / "run_$1_$2 $\\frac{a}{b}$.mcap"
     shutil.copy(SAMPLES / "incident.mcap", log)
     pdf = tmp_path / "r.pdf"
-    res = run_cli("replay", log, "--report", pdf, "--rrd", tmp_path / "r.rrd", "-q")
+    res = run_cli("replay", log, "--vehicle", "medusa", "--report", pdf, "--rrd", tmp_path / "r.rrd", "-q")
     assert res.returncode == 0, res.stderr
     assert pdf.read_bytes()[:5] == b"%PDF-"
 

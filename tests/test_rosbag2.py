@@ -45,9 +45,12 @@ def write_humble_bag(folder, truth, sensed, storage="sqlite3", seed=4):
         Status = T["sensor_msgs/msg/NavSatStatus"]
         msgs = []
         c, s = math.cos(-YAW), math.sin(-YAW)
-        for t in np.arange(0.0, float(truth.t.iloc[-1]), 0.1):
-            n, e = np.interp(t, truth.t, truth.x) - p0[0], np.interp(t, truth.t, truth.y) - p0[1]
-            psi = float(np.interp(t, truth.t, truth.psi)) - YAW
+        # the truth's columns taken out once: a DataFrame column read copies the frame's attrs
+        tt, tx, ty, tpsi = (truth[k].to_numpy() for k in ("t", "x", "y", "psi"))
+        ts_ = np.arange(0.0, float(tt[-1]), 0.1)
+        for t, n, e, psi in zip(ts_, np.interp(ts_, tt, tx) - p0[0], np.interp(ts_, tt, ty) - p0[1],
+                                np.interp(ts_, tt, tpsi) - YAW):
+            t, n, e, psi = float(t), float(n), float(e), float(psi)
             ln, le = c * n - s * e, s * n + c * e  # the odom frame's own axes
             yaw_enu = math.pi / 2 - psi
             hdr, ns = stamp(t)

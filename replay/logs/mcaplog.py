@@ -207,6 +207,7 @@ class McapLog:
         for ch, topic in chans.items():
             if self._bad.get(ch):
                 rec.details.append(f"{topic}: {self._bad[ch]} message(s) failed to decode and were dropped")
+                rec.damaged = True  # not "intact": a message was lost
         rec.messages = n_read
         return {topic: _time_ordered(concat_streams(parts)) for topic, parts in pieces.items() if parts}, n_read
 
@@ -236,6 +237,8 @@ class McapLog:
                 self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + 1
         return n_read
 
+    message_codec: str | None = None  # a rosbag2 compressed per message: each message's codec
+
     def _decode_piece(self, ch, times, data, offs, lens, role_hint: str) -> Stream | None:
         """One chunk's messages of one channel: by a fixed-layout fast path where the type
         has one and the bytes fit it, else by the generic decoder."""
@@ -243,6 +246,13 @@ class McapLog:
         adapter = ADAPTERS.get(schema.name if schema else "")
         if adapter is None or times.size == 0:
             return None
+        if self.message_codec:
+            data, offs, lens, keep = inflate_messages(self.message_codec, data, offs, lens)
+            if not keep.all():
+                self._bad[ch.id] = self._bad.get(ch.id, 0) + int(np.count_nonzero(~keep))
+                times = times[keep]
+            if times.size == 0:
+                return None
         side = "a_s" if role_hint == "starboard" else "a_p"
         parts: list[Stream] = []
         rest = np.ones(times.size, bool)
@@ -308,6 +318,33 @@ class McapLog:
         if isinstance(adapter, Float64Adapter):
             return adapter.from_messages(ch.topic, log_arr, msgs, side=side)
         return adapter.from_messages(ch.topic, log_arr, msgs)
+
+
+def inflate_messages(codec: str, data, offs, lens):
+    """Messages compressed one by one (rosbag2's per-message compression), inflated into one
+    buffer: (buffer, offsets, lengths, which messages were kept). Each within the bounded
+    inflate's limit, and all of them together within the limit of their compressed total, so
+    many small bombs cannot add up; a message beyond either is dropped."""
+    from .inflate import inflate, limit_for
+
+    budget = limit_for(int(np.sum(lens)) if len(lens) else 0)
+    parts, new_offs, new_lens = [], [], []
+    keep = np.zeros(len(offs), bool)
+    pos = 0
+    for i, (o, n) in enumerate(zip(offs.tolist(), lens.tolist())):
+        try:
+            out = inflate(codec, data[o:o + n], None)
+        except Exception:  # noqa: BLE001 (a bomb, damage or another codec: the message is dropped)
+            continue
+        if pos + len(out) > budget:
+            continue
+        parts.append(np.frombuffer(out, np.uint8))
+        new_offs.append(pos)
+        new_lens.append(len(out))
+        pos += len(out)
+        keep[i] = True
+    buf = np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+    return buf, np.asarray(new_offs, np.int64), np.asarray(new_lens, np.int64), keep
 
 
 GROUP_BYTES = 1 << 20  # chunks decoded together: most of the per-call saving, a bounded extra

@@ -352,6 +352,7 @@ def read_ros1(paths: list[Path], overrides: Overrides):
                 bad += 1
         if bad:
             rec.details.append(f"{topic}: {bad} message(s) failed to decode and were dropped")
+            rec.damaged = True  # not "intact": a message was lost
         if not msgs:
             continue
         streams[topic] = ad.from_messages(topic, np.asarray(log_ns, dtype=np.int64), msgs, **kw)

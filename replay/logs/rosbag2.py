@@ -53,16 +53,17 @@ class _Db3Connection:
         self.msgdef = type("Def", (), {"data": msgdef, "format": "msg"})() if msgdef else None
 
 
-def _db3_files(folder: Path) -> list[Path]:
+def _storage_files(folder: Path, suffix: str = ".db3") -> list[Path]:
+    """The bag's storage files of one kind, in metadata.yaml's order (else in name order)."""
     meta = folder / "metadata.yaml"
     if meta.is_file():
         import re
 
-        names = re.findall(r"^\s*-\s*(\S+\.db3)\s*$", meta.read_text(errors="replace")[:1 << 20], re.M)
-        files = [folder / Path(n).name for n in names if (folder / Path(n).name).is_file()]
+        names = re.findall(rf"^\s*-\s*(\S+{re.escape(suffix)})\s*$", meta.read_text(errors="replace")[:1 << 20], re.M)
+        files = [folder / Path(n).name for n in dict.fromkeys(names) if (folder / Path(n).name).is_file()]
         if files:
             return files
-    return sorted(folder.glob("*.db3"), key=lambda p: (len(p.name), p.name))
+    return sorted(folder.glob(f"*{suffix}"), key=lambda p: (len(p.name), p.name))
 
 
 DB3_BLOCK = 2000
@@ -76,7 +77,7 @@ class Db3Rows:
     def __init__(self, folder: Path):
         import sqlite3
 
-        self.files = _db3_files(folder)
+        self.files = _storage_files(folder)
         self.cons = []
         self.bad_rows = 0
         topics: dict[str, list] = {}
@@ -190,7 +191,7 @@ def _compression(meta: Path) -> tuple[str, str, str] | None:
 TMP_PREFIX = "auv-replay-rosbag2."
 
 
-def _inflate_files(folder: Path, fmt_: str, label: str):
+def _inflate_files(folder: Path, fmt_: str, label: str, suffix: str = ".db3"):
     """The bag's compressed storage files inflated, each within the bounded inflate's limits,
     into a temporary folder (removed by the caller on every exit; one named with this
     process's id, so a batch parent that kills it removes it too)."""
@@ -201,9 +202,9 @@ def _inflate_files(folder: Path, fmt_: str, label: str):
 
     tmp = tempfile.TemporaryDirectory(prefix=f"{TMP_PREFIX}{os.getpid()}.")
     try:
-        files = sorted(folder.glob(f"*.db3.{fmt_}")) or sorted(folder.glob("*.zstd"))
+        files = _storage_files(folder, f"{suffix}.{fmt_}")
         if not files:
-            raise BadInputError(f"{label}: metadata.yaml says {fmt_} per file, but no *.db3.{fmt_} file is there")
+            raise BadInputError(f"{label}: metadata.yaml says {fmt_} per file, but no *{suffix}.{fmt_} file is there")
         for f in files:
             data = inflate(fmt_, f.read_bytes(), None)
             (Path(tmp.name) / f.name[: -(len(fmt_) + 1)]).write_bytes(data)
@@ -293,11 +294,113 @@ def _streams(msgs, times, types, topics, plan) -> dict:
     return streams
 
 
+def _is_mcap_storage(folder: Path) -> bool:
+    meta = folder / "metadata.yaml"
+    comp = _compression(meta) if meta.is_file() else None
+    if comp is not None:
+        return comp[2] == "mcap"
+    if meta.is_file():
+        import re
+
+        storage = re.search(r"^\s*storage_identifier:\s*['\"]?(\w*)", meta.read_text(errors="replace"), re.M)
+        if storage and storage.group(1):
+            return storage.group(1).lower() == "mcap"
+    return not any(folder.glob("*.db3")) and any(folder.glob("*.mcap"))
+
+
+def _merged_topics(logs) -> list[TopicInfo]:
+    """One topic list over the bag's storage files (a split bag repeats its topics)."""
+    merged: dict[str, TopicInfo] = {}
+    for log_ in logs:
+        for t in log_.topics():
+            m = merged.get(t.name)
+            if m is None:
+                merged[t.name] = TopicInfo(t.name, t.type, t.count, t.first_ns, t.last_ns)
+                continue
+            if m.type != t.type:
+                continue  # as within one file: the topic's first type is read
+            m.count += t.count
+            m.first_ns = t.first_ns if m.first_ns is None else min(m.first_ns, t.first_ns or m.first_ns)
+            m.last_ns = t.last_ns if m.last_ns is None else max(m.last_ns, t.last_ns or m.last_ns)
+    return sorted(merged.values(), key=lambda t: t.name)
+
+
+def _merge_recovery(rec: Recovery, name: str, part: Recovery) -> None:
+    rec.damaged |= part.damaged
+    rec.dropped_chunks += part.dropped_chunks
+    rec.salvaged_messages += part.salvaged_messages
+    rec.messages += part.messages
+    if part.stopped_at and not rec.stopped_at:
+        rec.stopped_at = f"{name}: {part.stopped_at}"
+    rec.details.extend(f"{name}: {d}" for d in part.details)
+
+
+def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Recovery):
+    """A bag stored as MCAP, read by the project's own MCAP reader, file by file: its chunks
+    inflated within the bounds every MCAP gets (rosbags' reader inflates without bound: a
+    101 KB storage file took 6.1 GB), compressed files inflated bounded into a temporary
+    folder, compressed messages inflated bounded one by one."""
+    from .mcaplog import McapLog, _time_ordered, concat_streams
+
+    meta = folder / "metadata.yaml"
+    comp = _compression(meta) if meta.is_file() else None
+    tmpdir, codec = None, None
+    if comp is not None:
+        rec.details.append(f"{comp[0]} compression per {comp[1]}: inflated within the same bounds as every other log")
+        if comp[1] == "file":
+            tmpdir = _inflate_files(folder, comp[0], label, ".mcap")
+        else:
+            codec = comp[0]
+    logs = []
+    try:
+        files = _storage_files(Path(tmpdir.name) if tmpdir else folder, ".mcap")
+        if not files:
+            raise BadInputError(f"{label}: metadata.yaml names MCAP storage, but no .mcap file is there")
+        for f in files:
+            logs.append(McapLog(f))
+            logs[-1].message_codec = codec
+        topics = _merged_topics(logs)
+        plan, warnings = plan_roles(topics, overrides, label)
+        wanted: dict[str, str] = {}
+        for role, topic in plan.items():
+            wanted.setdefault(topic, role)
+        pieces: dict[str, list] = {}
+        how: dict[str, dict[str, int]] = {}
+        for f, log_ in zip(files, logs):
+            streams, _ = log_.read_topics(wanted)
+            for topic, st in streams.items():
+                pieces.setdefault(topic, []).append(st)
+            for topic, kinds in log_.how.items():
+                for k, v in kinds.items():
+                    how.setdefault(topic, {})[k] = how.get(topic, {}).get(k, 0) + v
+            _merge_recovery(rec, f.name, log_.scan.recovery)
+            for t in topics:
+                if t.name in wanted:
+                    t.read = (t.read or 0) + log_.read_counts.get(t.name, 0)
+    finally:
+        for log_ in logs:
+            log_.close()
+        if tmpdir is not None:
+            tmpdir.cleanup()
+    for t in topics:
+        kinds = how.get(t.name) or {}
+        t.decoded = " + ".join(f"{k} {v:,}" if len(kinds) > 1 else k for k, v in sorted(kinds.items())) or None
+    streams = {t: _time_ordered(concat_streams(p)) for t, p in pieces.items()}
+    paths = ([meta] if meta.is_file() else []) + sorted(p for p in folder.iterdir() if p.is_file() and (
+        p.suffix == ".mcap" or p.name.endswith(".mcap.zstd")))
+    seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topics) if topics else "no topics"
+    df = assemble(paths, "rosbag2", streams, plan, overrides, vehicle=vehicle_from_topics(topics), recovery=rec,
+                  warnings=warnings, heading_units_default=heading_units_by_source(topics), label=label, seen=seen)
+    return df, topics, rec
+
+
 def read_rosbag2(folder: Path, overrides: Overrides):
     """The canonical table of a rosbag2 folder: topics planned to roles, the wanted ones
     decoded (rosbags' typestore, with the bag's own message definitions), then assembled."""
     label = str(folder)
     rec = Recovery()
+    if _is_mcap_storage(folder):
+        return _read_mcap_storage(folder, overrides, label, rec)
     reader, tmpdir = _open_reader(folder, label, rec)
     try:
         counts: dict[str, int] = {}

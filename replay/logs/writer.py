@@ -144,8 +144,10 @@ def write_mission_mcap(path: Path, sensed: dict, start_utc_ns: int, vehicle: str
         ok = np.zeros(ct.size, bool)
     du = np.interp(ct, dvl.t, dvl.u) if dvl is not None else np.full(ct.size, np.nan)
     dv = np.interp(ct, dvl.t, dvl.v) if dvl is not None else np.full(ct.size, np.nan)
+    # columns taken out once: each read of a DataFrame's column copies its attrs
+    cpsi, cr = comp.psi.to_numpy(), comp.r.to_numpy()
     for i in np.nonzero(ok)[0]:
-        events.append((ct[i], 0, ("odom", xi[i], yi[i], comp.psi.iloc[i], du[i], dv[i], comp.r.iloc[i])))
+        events.append((ct[i], 0, ("odom", xi[i], yi[i], cpsi[i], du[i], dv[i], cr[i])))
     cmd = sensed["commands"]
     for t, ap, a_s in zip(cmd.t.to_numpy(), cmd.a_p.to_numpy(), cmd.a_s.to_numpy()):
         events.append((t, 2, ("thr", ap, a_s)))
