@@ -10,6 +10,8 @@ scheduler, queue or pool of our own.
 """
 from __future__ import annotations
 
+from collections import deque
+
 import hashlib
 import json
 import math
@@ -251,6 +253,13 @@ def jsonable(o):
     return str(o)
 
 
+def upload_size(unit: list[Path]) -> int:
+    """The bytes `--upload` sends for a log (every file of it), from the sizes alone."""
+    from .report import log_files
+
+    return sum(f.stat().st_size for f in log_files(unit))
+
+
 def options_key(command: str, args: list[str]) -> str:
     """What makes two runs of a log the same run: the command and its options."""
     return hashlib.sha256(json.dumps([command, list(args)]).encode()).hexdigest()[:16]
@@ -296,7 +305,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
         from .report import log_files
 
         members = log_files(unit)
-        size = sum(f.stat().st_size for f in members)
+        size = upload_size(unit)
         if size > upload_max:  # from the sizes, before a byte is read
             raise ValueError(f"{unit_label(unit)}: {size / 2**20:.0f} MiB, larger than the --upload limit of "
                              f"{upload_max / 2**20:.0f} MiB")
@@ -305,6 +314,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
             files[rel] = f.read_bytes()
         return files
 
+    payload.window = 2 * upload_max if upload else 0  # bytes of uploads in flight at most (always one log)
     try:
         return _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save,
                     progress, payload, row_of, t0)
@@ -339,30 +349,60 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
         link = client.dashboard_link
         progress(f"Dask: {len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s) at "
                  f"{client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
-        futures = {}
-        for i, (unit, sha) in enumerate(todo):
-            try:
-                data = payload(unit)
-            except (ValueError, OSError) as exc:
-                rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
-                                               "wall_s": 0.0}))
-                continue
-            fut = client.submit(run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir,
-                                # the index too: two identical logs are two runs (one key made Dask keep one)
-                                report_dir, key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1)
-            futures[fut] = (unit, sha)
+        futures: dict = {}
+        queue = deque(enumerate(todo))
+        ac = as_completed()
+        n_workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
+        in_flight = {"bytes": 0, "uploads": 0, "refused": 0}
+
+        def submit_more():
+            """Tasks submitted in order; with --upload, only while the uploads not yet
+            finished stay within the window (bytes, and two logs a worker), so the logs'
+            bytes are streamed to the cluster instead of all held at once."""
+            while queue:
+                i, (unit, sha) = queue[0]
+                try:
+                    size = upload_size(unit) if payload.window else 0
+                except OSError:  # gone or unreadable: payload() makes its row
+                    size = 0
+                if in_flight["uploads"] and size <= payload.window // 2 and (
+                        in_flight["bytes"] + size > payload.window or in_flight["uploads"] >= 2 * n_workers):
+                    return
+                queue.popleft()
+                try:
+                    data = payload(unit)
+                except (ValueError, OSError) as exc:
+                    rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
+                                                   "wall_s": 0.0}))
+                    in_flight["refused"] += 1
+                    continue
+                fut = client.submit(run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data,
+                                    rrd_dir, report_dir,
+                                    # the index too: two identical logs are two runs (one key made Dask keep one)
+                                    key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1)
+                del data
+                futures[fut] = (unit, sha, size if payload.window else 0)
+                in_flight["bytes"] += futures[fut][2]
+                in_flight["uploads"] += bool(payload.window)
+                ac.add(fut)
+
+        submit_more()
         n_done = 0
-        for fut in as_completed(list(futures)):
-            unit, sha = futures[fut]
+        for fut in ac:
+            unit, sha, size = futures.pop(fut)
+            in_flight["bytes"] -= size
+            in_flight["uploads"] -= bool(payload.window)
+            submit_more()
             try:
                 res = fut.result()
             except (FutureCancelledError, Exception) as exc:  # the worker died twice (KilledWorker), or was lost
                 res = {"status": "worker died", "exit_code": 1, "wall_s": math.nan,
                        "message": f"{type(exc).__name__}: the worker running it died (retried once): {exc}"[:500]}
             rows.append(row_of(unit, sha, res))
+            fut.release()  # its result is in the row: the scheduler may forget the task and its upload
             n_done += 1
-            running = sum(1 for f in futures if f.status == "pending")
-            _report(progress, n_done, len(futures), rows, t0, running)
+            running = len(futures)
+            _report(progress, n_done, len(todo) - in_flight["refused"], rows, t0, running)
             if time.monotonic() - last_save > 5:
                 save(rows)
                 last_save = time.monotonic()

@@ -4,6 +4,7 @@ loopback; a worker killed mid-batch; bad and damaged logs in the batch; resume."
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -388,6 +389,24 @@ def test_same_named_logs_and_dash_names_each_get_their_own_outputs(tmp_path):
         # three identical logs are three rows (one Dask key made it one), each with its own report
         assert len(rows) == 3 and set(rows.status) == {"ok"}, rows[["path", "status", "message"]]
         assert len(list(rep.glob("*.html"))) == 3
+
+
+def test_uploads_are_streamed_to_the_cluster_a_window_at_a_time(tmp_path):
+    """Before: every log's bytes were read and submitted at once (ten 200 MB uploads held
+    5.1 GB). Now the uploads in flight stay within twice --upload-limit: with six 24 MiB
+    logs and a 32 MiB limit, at most two run at a time, and every row is still made."""
+    logs = tmp_path / "big"
+    logs.mkdir()
+    body = (SAMPLES / "trial.csv").read_bytes()
+    for k in range(6):  # the same trial with 24 MiB of blank lines (which a CSV reader skips)
+        (logs / f"trial_{k}.csv").write_bytes(body + b"\n" * ((24 << 20) + k))
+    out = tmp_path / "up.parquet"
+    res = run_cli("batch", "calibrate", logs, "-o", out, "--upload", "--upload-limit", "32MiB", "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    running = [int(m) for m in re.findall(r"(\d+) running", res.stderr)]
+    assert len(running) == 6 and max(running) <= 2, res.stderr  # before: 5 pending after the first row
+    df = pd.read_parquet(out)
+    assert len(df) == 6 and set(df.status) == {"ok"} and df.delta_psi_deg.nunique() == 1, df[["path", "status"]]
 
 
 def test_uploaded_copies_are_removed_and_a_replay_upload_needs_a_recording_folder(tmp_path):

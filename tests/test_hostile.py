@@ -108,7 +108,7 @@ def zeros_compressed(compression: str, n_bytes: int) -> bytes:
     return b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
 
 
-def official_mcap(path: Path, compression: str) -> tuple[int, int]:
+def official_mcap(path: Path, compression: str, profile: str = "") -> tuple[int, int]:
     """An MCAP from mcap's own Writer: one chunk of 6 MB of incompressible messages. Returns
     the chunk's (offset, length) as mcap's own reader finds them in the summary."""
     from mcap.reader import make_reader
@@ -119,7 +119,7 @@ def official_mcap(path: Path, compression: str) -> tuple[int, int]:
     rng = np.random.default_rng(0)
     with open(path, "wb") as f:
         w = Writer(f, chunk_size=64 << 20, compression={"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression])
-        w.start()
+        w.start(profile)
         # a navigation topic, so that the reader must open the chunk (a topic without a role
         # is never inflated)
         sid = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", definition("nav_msgs/Odometry").encode())
@@ -155,6 +155,7 @@ def bombs(tmp_path_factory):
     off, _ = official_mcap(p, "zstd")
     patch_mcap_chunk(p, off, z10, 10 << 30)
     cases["zstd declaring 10 GiB"] = p
+    cases["10 GiB of zstd zeros"] = z10
     p = d / "zstd_truncated.mcap"  # the last chunk cut off, declaring 4 KiB (the salvage path)
     off, _ = official_mcap(p, "zstd")
     patch_mcap_chunk(p, off, z10, 4096)
@@ -221,17 +222,18 @@ def test_rosbag2_mcap_storage_bombs_stay_bounded(bombs, tmp_path):
     from mcap.writer import Writer
     from rosbags.rosbag2 import CompressionMode
 
-    # the chunk bomb as the bag's storage file
+    # the chunk bomb as the bag's storage file (the ros2 profile, as rosbag2 writes it)
     bag = _mcap_storage_bag(tmp_path / "chunk_bomb")
     storage = next(bag.glob("*.mcap"))
-    shutil.copyfile(bombs["zstd declaring 10 GiB"], storage)
+    off, _ = official_mcap(storage, "zstd", profile="ros2")
+    patch_mcap_chunk(storage, off, bombs["10 GiB of zstd zeros"], 10 << 30)
     rc, err, peak = run_bounded(["info", bag], tmp_path)
     assert peak < PEAK_LIMIT_MB and rc in (0, 2) and "Traceback" not in err, (peak, err)
     assert "dropped" in err or "no navigation data" in err, err
     # compressed per message: the bag rewritten by mcap's Writer with bombs for messages
     good = _mcap_storage_bag(tmp_path / "per_message", CompressionMode.MESSAGE)
     one_gib = zeros_compressed("zstd", 1 << 30)
-    one_mib = zstandard.ZstdCompressor().compress(bytes(1 << 20))
+    one_mib = zstandard.ZstdCompressor().compress(b"\xff" * (1 << 20))  # no CDR header: never decodes
     for name, bad in (("one", {7: one_gib}), ("many", {k: one_mib for k in range(50, 4050)})):
         folder = tmp_path / f"bomb_{name}"
         shutil.copytree(good, folder)
@@ -267,6 +269,38 @@ def test_rosbag2_mcap_storage_bombs_stay_bounded(bombs, tmp_path):
     assert set(glob.glob(tempfile.gettempdir() + "/auv-replay-rosbag2.*")) == before
     rc, err, _ = run_bounded(["info", src], tmp_path)
     assert rc == 0, err
+
+
+def test_a_bag_of_40000_typed_topics_is_read_in_seconds_and_named_in_one_short_line(tmp_path):
+    """A rosbag2 sqlite3 store (as rosbag2 lays it out) of 40,000 topics, each with its own
+    type and stored definition. Before: 5 min 25 s registering every type, then an error line
+    of 1.2 MB listing them all. Now only the planned topics' types are parsed, and the
+    error names a few and counts the rest."""
+    import sqlite3
+    import time
+
+    folder = tmp_path / "many_topics"
+    folder.mkdir()
+    con = sqlite3.connect(folder / "many_topics_0.db3")
+    con.executescript(
+        "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, serialization_format "
+        "TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL, type_description_hash TEXT NOT NULL);"
+        "CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT NOT NULL, encoding TEXT NOT NULL, "
+        "encoded_message_definition TEXT NOT NULL, type_description_hash TEXT NOT NULL);"
+        "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, "
+        "data BLOB NOT NULL);")
+    n = 40_000
+    con.executemany("INSERT INTO topics VALUES (?,?,?,?,?,?)",
+                    [(i + 1, f"/t{i}", f"pkg{i}/msg/T{i}", "cdr", "", "") for i in range(n)])
+    con.executemany("INSERT INTO message_definitions VALUES (?,?,?,?,?)",
+                    [(i + 1, f"pkg{i}/msg/T{i}", "ros2msg", "float64 x\n" * 50, "") for i in range(n)])
+    con.executemany("INSERT INTO messages VALUES (?,?,?,?)", [(i + 1, i + 1, 10**18 + i, bytes(8)) for i in range(n)])
+    con.commit()
+    con.close()
+    t0 = time.perf_counter()
+    rc, err, _ = run_bounded(["info", folder], tmp_path)
+    assert time.perf_counter() - t0 < 60 and rc == 2 and "Traceback" not in err, err[:500]
+    assert len(err) < 2000 and "39,988 more" in err and "no navigation data" in err, err[:500]
 
 
 def official_bag(path: Path) -> None:

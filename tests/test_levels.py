@@ -63,6 +63,24 @@ def test_bad_levels_input_is_one_line(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+def test_a_table_beyond_the_budget_is_refused_before_any_work(tmp_path):
+    """Before: `--a0 0:100:0.1 --da 0:50:0.1 --samples 10000` started ~3e9 limit cycles (its
+    runs' list alone beyond the machine's memory). Now one line, exit 2, at once, with the
+    table's size and the option that raises the budget; a table within it still runs."""
+    import time
+
+    t0 = time.perf_counter()
+    res = run_cli("levels", "--vehicle", "medusa", "--param-sd", "0.05", "--a0", "0:100:0.1", "--da", "0:50:0.1",
+                  "--samples", "10000")
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "limit cycles" in res.stderr and "--max-cycles" in res.stderr and "pairs" in res.stderr, res.stderr
+    assert time.perf_counter() - t0 < 20
+    # the count is pairs x (draws + 1): 2 pairs x 4 = 8 runs fit a budget of 8, not of 7
+    args = ["levels", "--vehicle", "medusa", "--param-sd", "0.05", "--a0", "50", "--da", "10,20", "--samples", "3"]
+    assert run_cli(*args, "--max-cycles", "7").returncode == 2
+    assert run_cli(*args, "--max-cycles", "8", "--json").returncode == 0
+
+
 def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path):
     """Fit the multi-phase trial (three level pairs of a vehicle that is not MEDUSA), then the
     table at two pairs it never ran; and the consistency check against the trial agrees for

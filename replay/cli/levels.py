@@ -25,6 +25,12 @@ EXAMPLES = (
 )
 
 
+# About two minutes of this 2-core machine (the bench: ~700 limit cycles/s), and a few
+# hundred MiB: the runs' list, their parameter draws and one block of trajectories at a time.
+MAX_CYCLES = 100_000
+CYCLE_BYTES = 400  # the runs' list and the draws, per limit cycle (measured: ~250)
+
+
 def _options(f):
     return stack(
         model_options(), param_sd_option,
@@ -43,6 +49,9 @@ def _options(f):
                help="Required V_f over the current [fraction] (0.2: V_f at least 1.2 x the current)."),
         option("--extrapolate", is_flag=True, section=LEVELS,
                help="Let the recommendation leave the (a0, Δa) pairs a trial tested (the model's extrapolation)."),
+        option("--max-cycles", "max_cycles", type=Num(1, 1e9, integer=True), default=MAX_CYCLES, show_default=True,
+               section=LEVELS, help="Most limit cycles to simulate (pairs x (draws + 1)); a larger table is refused "
+                                    "before any work, with its size [count]."),
         option("--log", "log_path", default=None, type=click.Path(), metavar="TRIAL", section=LEVELS,
                help="A calibration trial: the model's Δψ at each of its phases' levels against the calibrated one."),
         seed_option("the parameter draws"),
@@ -164,8 +173,18 @@ def table_lines(t) -> list[str]:
     return lines + [check_line(c) for c in t["checks"]]
 
 
+def check_budget(n_pairs: int, samples: int, max_cycles: int) -> None:
+    """A table whose limit cycles exceed the budget is refused before any work, with its size."""
+    total = n_pairs * (samples + 1)
+    if total > max_cycles:
+        raise BadInputError(
+            f"--a0 x --da give {n_pairs:,} pairs, and with --samples {samples} that is {total:,} limit cycles (about "
+            f"{total / 700 / 60:,.0f} min at ~700 a second here, {total * CYCLE_BYTES / 2**20:,.0f} MiB); the budget is "
+            f"{max_cycles:,}: coarsen the grid, lower --samples, or raise --max-cycles")
+
+
 def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, seed, current_speed, margin, log_path,
-            extrapolate) -> dict:
+            extrapolate, max_cycles: int = MAX_CYCLES) -> dict:
     """The table and what goes with it: the pairs, their intervals, the tested pairs, the
     recommendation and the checks against the trial."""
     from estimators import levels as lv
@@ -180,9 +199,11 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     stderr, log_cov = model_uncertainty(spec, "--model")
     if param_sd is not None:
         stderr, log_cov = {k: abs(v) * param_sd for k, v in params.to_dict().items()}, None
+    n = int(samples) if (stderr or log_cov) else 0
+    check_budget(len(grid), n, int(max_cycles))
     cal_phases = calibrated_phases(log_path) if log_path else []
     extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
-    n = int(samples) if (stderr or log_cov) else 0
+    check_budget(len(grid) + len(extra), n, int(max_cycles))
     rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov)
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
     tested = tested_levels(spec) + extra
@@ -206,7 +227,7 @@ def register(group):
     @command(group, examples=EXAMPLES)
     @_options
     def levels(model_file, vehicle_name, param_sd, samples, a0_spec, da_spec, controller_rate, current_speed, margin,
-               extrapolate, log_path, seed, output, plot, as_json):
+               extrapolate, max_cycles, log_path, seed, output, plot, as_json):
         """The onboard table: Δψ, V_f, period, turning radius and excursion for each (a0, Δa), with 95 % intervals."""
         spec, opt = model_choice(model_file, vehicle_name, "levels")
         if output:
@@ -216,7 +237,7 @@ def register(group):
         if log_path:
             check_inputs([log_path])
         t = compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, seed,
-                    aliased(current_speed, "current_speed"), margin, log_path, extrapolate)
+                    aliased(current_speed, "current_speed"), margin, log_path, extrapolate, max_cycles)
         if output:
             write_csv(output, t["rows"], t["rec"])
         if plot:

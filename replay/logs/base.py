@@ -105,6 +105,19 @@ def adapter_provides(type_name: str, topic: str, role: str) -> bool:
     return set(ROLE_QUANTITIES[role]) <= set(ad.provides)
 
 
+SEEN_TOPICS = 12  # topics an error names; a log of thousands gets their count
+
+
+def topics_seen(topics, label=lambda t: f"{t.name} [{t.type}]") -> str:
+    """The topics a log holds, for an error that found none of use: the first few and a count
+    (a bag of 40,000 topics made a one-line error of 1.2 MB)."""
+    if not topics:
+        return "no topics"
+    names = [label(t) for t in topics[:SEEN_TOPICS]]
+    more = f", and {len(topics) - SEEN_TOPICS:,} more" if len(topics) > SEEN_TOPICS else ""
+    return "topics: " + ", ".join(names) + more
+
+
 def plan_roles(topics: list[TopicInfo], overrides: Overrides, path_label: str) -> tuple[dict[str, str], list[str]]:
     """Choose the topic for each role; returns (role -> topic, warnings)."""
     by_name = {t.name: t for t in topics}

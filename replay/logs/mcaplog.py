@@ -19,7 +19,7 @@ import numpy as np
 
 from . import cdr
 from .adapters import ADAPTERS, Float64Adapter, NavSatFixAdapter, OdometryAdapter, is_ned_frame, pick_times
-from .base import Overrides, TopicInfo, assemble, plan_roles
+from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .table import Recovery, Stream
 
 from .mcap_scan import OP_CHANNEL, OP_MESSAGE, OP_SCHEMA, _chunk_records, _register, scan
@@ -427,7 +427,7 @@ def read_mcap(path: Path, overrides: Overrides) -> "object":
             scenario = _json_or_text(raw.get("scenario"))
             if isinstance(scenario, dict):  # a simulated run's scenario: its fields win
                 metadata.update(scenario)
-        seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topics) if topics else "no topics"
+        seen = topics_seen(topics)
         rec = log_.scan.recovery
         df = assemble([path], "mcap", streams, plan, overrides, metadata=metadata,
                       vehicle=metadata.get("vehicle") or vehicle_from_topics(topics), recovery=rec, warnings=warnings,

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from .adapters import ADAPTERS, Float64Adapter
-from .base import Overrides, TopicInfo, assemble, plan_roles
+from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .mcaplog import heading_units_by_source, vehicle_from_topics
 from .inflate import inflate
 from .ros1_layout import columnar
@@ -356,7 +356,7 @@ def read_ros1(paths: list[Path], overrides: Overrides):
         if not msgs:
             continue
         streams[topic] = ad.from_messages(topic, np.asarray(log_ns, dtype=np.int64), msgs, **kw)
-    seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topic_list) if topic_list else "no topics"
+    seen = topics_seen(topic_list)
     df = assemble(paths, "ros1", streams, plan, overrides, vehicle=vehicle_from_topics(topic_list), recovery=rec,
                   warnings=warnings, heading_units_default=heading_units_by_source(topic_list), label=label, seen=seen)
     return df, topic_list, rec

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import BadInputError
 from .adapters import ADAPTERS, Float64Adapter
-from .base import Overrides, TopicInfo, assemble, plan_roles
+from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .mcaplog import heading_units_by_source, vehicle_from_topics
 from .table import Recovery
 
@@ -388,7 +388,7 @@ def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Reco
     streams = {t: _time_ordered(concat_streams(p)) for t, p in pieces.items()}
     paths = ([meta] if meta.is_file() else []) + sorted(p for p in folder.iterdir() if p.is_file() and (
         p.suffix == ".mcap" or p.name.endswith(".mcap.zstd")))
-    seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topics) if topics else "no topics"
+    seen = topics_seen(topics)
     df = assemble(paths, "rosbag2", streams, plan, overrides, vehicle=vehicle_from_topics(topics), recovery=rec,
                   warnings=warnings, heading_units_default=heading_units_by_source(topics), label=label, seen=seen)
     return df, topics, rec
@@ -410,9 +410,12 @@ def read_rosbag2(folder: Path, overrides: Overrides):
             types.setdefault(c.topic, c.msgtype)
         topics = [TopicInfo(t, types[t], counts[t]) for t in sorted(types)]
         plan, warnings = plan_roles(topics, overrides, label)
-        store, type_warnings = _typestore(reader.connections)
+        # only the planned topics' definitions are parsed: a bag of 40,000 topics with their
+        # definitions took 5 minutes registering types it never read
+        planned = [c for c in reader.connections if c.topic in set(plan.values())]
+        store, type_warnings = _typestore(planned)
         warnings += type_warnings
-        wanted = [c for c in reader.connections if c.topic in set(plan.values()) and c.msgtype in store.types]
+        wanted = [c for c in planned if c.msgtype in store.types]
         msgs, times, bad, n_read = _messages(reader, wanted, store, rec)
         # what the sources' SHA-256 covers: the metadata and every storage file
         paths = ([folder / "metadata.yaml"] if (folder / "metadata.yaml").is_file() else []) + sorted(
@@ -429,7 +432,7 @@ def read_rosbag2(folder: Path, overrides: Overrides):
         rec.damaged = True  # not "intact": a message was lost
     rec.messages = n_read
     streams = _streams(msgs, times, types, topics, plan)
-    seen = "topics: " + ", ".join(f"{t.name} [{t.type}]" for t in topics) if topics else "no topics"
+    seen = topics_seen(topics)
     df = assemble(paths, "rosbag2", streams, plan, overrides, vehicle=vehicle_from_topics(topics), recovery=rec,
                   warnings=warnings, heading_units_default=heading_units_by_source(topics), label=label, seen=seen)
     return df, topics, rec

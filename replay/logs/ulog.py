@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BadInputError
-from .base import Overrides, assemble
+from .base import Overrides, assemble, topics_seen
 from .fields import Source, channel_override, has_magic, interp_time_base, plan_sources, roles_on_topics
 from .table import Recovery
 
@@ -193,7 +193,7 @@ def read_ulog(path: Path, overrides: Overrides):
     if clock is None:
         warnings.append(f"{label}: no GPS time in the log: times are PX4's time since boot")
     streams = {name: s.stream() for name, s in sources.items() if name in plan.values()}
-    seen = "topics: " + ", ".join(f"{t.name} ({t.count})" for t in topics)
+    seen = topics_seen(topics, lambda t: f"{t.name} ({t.count})")
     df = assemble([path], "ulog", streams, plan, overrides, recovery=rec, warnings=warnings, label=label, seen=seen,
                   clock_utc=clock is not None, frame_origin=frame_origin)
     df.attrs["clock"] = clock or "time since boot"
