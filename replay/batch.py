@@ -339,7 +339,6 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
         save(rows)
         return rows
 
-    from distributed import as_completed
     from distributed.client import FutureCancelledError
 
     from .cluster import client_for
@@ -347,52 +346,17 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
     client, cluster = client_for(scheduler, workers)
     try:
         link = client.dashboard_link
-        progress(f"Dask: {len(client.scheduler_info(n_workers=-1).get('workers', {}))} worker(s) at "
-                 f"{client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
-        futures: dict = {}
-        queue = deque(enumerate(todo))
-        ac = as_completed()
-        n_workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
-        in_flight = {"bytes": 0, "uploads": 0, "refused": 0}
-
-        def submit_more():
-            """Tasks submitted in order; with --upload, only while the uploads not yet
-            finished stay within the window (bytes, and two logs a worker), so the logs'
-            bytes are streamed to the cluster instead of all held at once."""
-            while queue:
-                i, (unit, sha) = queue[0]
-                try:
-                    size = upload_size(unit) if payload.window else 0
-                except OSError:  # gone or unreadable: payload() makes its row
-                    size = 0
-                if in_flight["uploads"] and size <= payload.window // 2 and (
-                        in_flight["bytes"] + size > payload.window or in_flight["uploads"] >= 2 * n_workers):
-                    return
-                queue.popleft()
-                try:
-                    data = payload(unit)
-                except (ValueError, OSError) as exc:
-                    rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
-                                                   "wall_s": 0.0}))
-                    in_flight["refused"] += 1
-                    continue
-                fut = client.submit(run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data,
-                                    rrd_dir, report_dir,
-                                    # the index too: two identical logs are two runs (one key made Dask keep one)
-                                    key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1)
-                del data
-                futures[fut] = (unit, sha, size if payload.window else 0)
-                in_flight["bytes"] += futures[fut][2]
-                in_flight["uploads"] += bool(payload.window)
-                ac.add(fut)
-
-        submit_more()
+        n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        progress(f"Dask: {n_workers} worker(s) at {client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
+        feed = _Feeder(client, todo, payload, lambda unit, sha, i, data: client.submit(
+            run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir, report_dir,
+            # the index too: two identical logs are two runs (one key made Dask keep one)
+            key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1), max(1, n_workers))
+        feed.more(rows, row_of)
         n_done = 0
-        for fut in ac:
-            unit, sha, size = futures.pop(fut)
-            in_flight["bytes"] -= size
-            in_flight["uploads"] -= bool(payload.window)
-            submit_more()
+        for fut in feed.done:
+            unit, sha = feed.finished(fut)
+            feed.more(rows, row_of)
             try:
                 res = fut.result()
             except (FutureCancelledError, Exception) as exc:  # the worker died twice (KilledWorker), or was lost
@@ -401,8 +365,7 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
             rows.append(row_of(unit, sha, res))
             fut.release()  # its result is in the row: the scheduler may forget the task and its upload
             n_done += 1
-            running = len(futures)
-            _report(progress, n_done, len(todo) - in_flight["refused"], rows, t0, running)
+            _report(progress, n_done, len(todo) - feed.refused, rows, t0, len(feed.futures))
             if time.monotonic() - last_save > 5:
                 save(rows)
                 last_save = time.monotonic()
@@ -412,6 +375,57 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+class _Feeder:
+    """The batch's tasks submitted in order; with --upload only while the uploads not yet
+    finished stay within the window (twice --upload-limit, and two logs a worker), so the
+    logs' bytes stream to the cluster instead of being held all at once (ten 200 MB logs
+    held 3.5 GB)."""
+
+    def __init__(self, client, todo, payload, submit, n_workers: int):
+        from distributed import as_completed
+
+        self.queue = deque(enumerate(todo))
+        self.payload, self.submit, self.n_workers = payload, submit, n_workers
+        self.window = payload.window
+        self.futures: dict = {}
+        self.done = as_completed()
+        self.bytes = self.uploads = self.refused = 0
+
+    def _waits(self, size: int) -> bool:
+        return bool(self.uploads) and size <= self.window // 2 and (
+            self.bytes + size > self.window or self.uploads >= 2 * self.n_workers)
+
+    def more(self, rows, row_of) -> None:
+        while self.queue:
+            i, (unit, sha) = self.queue[0]
+            try:
+                size = upload_size(unit) if self.window else 0
+            except OSError:  # gone or unreadable: payload() makes its row
+                size = 0
+            if self._waits(size):
+                return
+            self.queue.popleft()
+            try:
+                data = self.payload(unit)
+            except (ValueError, OSError) as exc:
+                rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
+                                               "wall_s": 0.0}))
+                self.refused += 1
+                continue
+            fut = self.submit(unit, sha, i, data)
+            del data
+            self.futures[fut] = (unit, sha, size if self.window else 0)
+            self.bytes += self.futures[fut][2]
+            self.uploads += bool(self.window)
+            self.done.add(fut)
+
+    def finished(self, fut):
+        unit, sha, size = self.futures.pop(fut)
+        self.bytes -= size
+        self.uploads -= bool(self.window)
+        return unit, sha
 
 
 def _report(progress, done: int, total: int, rows: list[dict], t0: float, running: int) -> None:

@@ -11,6 +11,18 @@ import pytest
 from sim import MEDUSA, HomingLaw, Mission, NominalLaw, simulate
 from sim.sensors import SensorConfig, sense
 
+def pytest_collection_modifyitems(items):
+    """The slow tests first, the longest (`slow(SECONDS)`) before the others (a stable sort
+    keeps the rest in file order): xdist hands tests
+    out in collection order, and a long test handed out last kept one worker busy alone for
+    a minute while the other sat idle."""
+    def seconds(item):
+        mark = item.get_closest_marker("slow")
+        return 0.0 if mark is None else float(mark.args[0]) if mark.args else 10.0
+
+    items.sort(key=lambda item: -seconds(item))
+
+
 START_NS = 1_780_308_000_000_000_000
 ORIGIN = (38.70, -9.20)
 

@@ -51,6 +51,7 @@ def _free_port():
     return port
 
 
+@pytest.mark.slow
 def test_a_local_cluster_runs_every_log_and_records_every_outcome(campaign, tmp_path):
     out = tmp_path / "summary.parquet"
     res = run_cli("batch", "calibrate", campaign, "-o", out, "--workers", "2", "--csv")
@@ -77,6 +78,7 @@ def test_a_local_cluster_runs_every_log_and_records_every_outcome(campaign, tmp_
     assert len(pd.read_parquet(out)) == 6
 
 
+@pytest.mark.slow
 def test_synchronous_gives_the_same_rows(campaign, tmp_path):
     a, b = tmp_path / "a.parquet", tmp_path / "b.parquet"
     assert run_cli("batch", "calibrate", campaign / "day2", "-o", a, "--scheduler", "synchronous").returncode == 0
@@ -107,6 +109,7 @@ def test_a_run_past_its_timeout_is_killed_and_recorded(campaign, tmp_path):
     assert row.status == "timeout" and "1 s" in row.message
 
 
+@pytest.mark.slow(70)
 def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(campaign, tmp_path):
     port = _free_port()
     procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
@@ -202,6 +205,7 @@ def test_a_run_over_its_memory_cap_is_a_row_not_the_end(campaign, tmp_path):
     assert row.status == "memory" and "memory-limit" in row.message, (row.status, row.message)
 
 
+@pytest.mark.slow(30)
 def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -368,6 +372,7 @@ def test_discovery_visits_each_log_once_and_a_fifo_is_a_row(tmp_path):
     assert fifo.status == "bad input" and "not a regular file" in fifo.message
 
 
+@pytest.mark.slow
 def test_same_named_logs_and_dash_names_each_get_their_own_outputs(tmp_path):
     import pandas as pd
 
@@ -391,6 +396,7 @@ def test_same_named_logs_and_dash_names_each_get_their_own_outputs(tmp_path):
         assert len(list(rep.glob("*.html"))) == 3
 
 
+@pytest.mark.slow
 def test_uploads_are_streamed_to_the_cluster_a_window_at_a_time(tmp_path):
     """Before: every log's bytes were read and submitted at once (ten 200 MB uploads held
     5.1 GB). Now the uploads in flight stay within twice --upload-limit: with six 24 MiB

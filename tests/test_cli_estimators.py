@@ -54,6 +54,7 @@ def test_a_constant_command_log_reports_the_current_and_exits_3(tmp_path):
     assert set(out) == CAL_KEYS and out["delta_psi_deg"] is None and abs(out["current"]["e"] - 0.01) < 0.004
 
 
+@pytest.mark.slow
 def test_fit_writes_a_model_the_simulator_loads(tmp_path):
     log = tmp_path / "homing.mcap"
     assert run_cli("simulate", "--target-ned", "0,0", "--start", "-20,20,0", "--duration", "1800", "-o", log).returncode == 0

@@ -102,6 +102,7 @@ def test_simulate_writes_a_ros2_mission_log_with_sensor_models(tmp_path):
     assert md["params"]["m_u"] == 37.0 and md["sensors"]["gps_noise_m"] == 0.2
 
 
+@pytest.mark.slow
 def test_the_seed_makes_runs_reproducible(tmp_path):
     a, b, c = (tmp_path / n for n in ("a.mcap", "b.mcap", "c.mcap"))
     for path, seed in ((a, 1), (b, 1), (c, 2)):

@@ -115,6 +115,7 @@ def test_missing_heading_names_the_role():
 # Vehicles 1, 3 and 4 are the ones an earlier fit (segments restarted from velocities
 # derived from noisy positions) missed by 5 % in V_f or 5 deg in delta psi; the sensor seeds
 # differ so the command log's clock phase differs too.
+@pytest.mark.slow
 @pytest.mark.parametrize("vehicle, sensors", [(1, 3), (3, 11), (4, 7), (5, 3)])
 def test_fit_recovers_a_vehicle_that_is_not_medusa(vehicle, sensors):
     # Each parameter scaled by its own factor in [0.5, 2] (K fixes the scale and stays).

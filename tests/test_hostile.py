@@ -209,6 +209,7 @@ def _mcap_storage_bag(folder: Path, compression=None) -> Path:
     return folder
 
 
+@pytest.mark.slow
 def test_rosbag2_mcap_storage_bombs_stay_bounded(bombs, tmp_path):
     """rosbag2 with MCAP storage, read by rosbags before, inflated without bound (a 101 KB
     storage file took 6.1 GB). Now: the storage file is a chunk bomb, a message is a bomb,
@@ -335,6 +336,7 @@ def bag_records(buf: bytes):
         p = q + 4 + dlen
 
 
+@pytest.mark.slow
 def test_a_ros1_bz2_bomb_is_dropped_in_bounded_memory(tmp_path):
     """A bz2 chunk declaring 1000 bytes that inflates to 1 GiB. Before: 8.2 GB."""
     path = tmp_path / "bomb.bag"

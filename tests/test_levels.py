@@ -81,6 +81,7 @@ def test_a_table_beyond_the_budget_is_refused_before_any_work(tmp_path):
     assert run_cli(*args, "--max-cycles", "8", "--json").returncode == 0
 
 
+@pytest.mark.slow
 def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path):
     """Fit the multi-phase trial (three level pairs of a vehicle that is not MEDUSA), then the
     table at two pairs it never ran; and the consistency check against the trial agrees for

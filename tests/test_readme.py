@@ -42,6 +42,7 @@ def workdir(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", COMMANDS)
 def test_a_readme_command_runs_as_written(command, workdir):
     argv = shlex.split(command)

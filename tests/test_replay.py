@@ -2,6 +2,7 @@
 Rerun recording (read back without a viewer) and bad input."""
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -383,6 +384,17 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
             assert ("0100007F", p) in listening and ("00000000", p) not in listening  # 127.0.0.1 only
         page = urllib.request.urlopen(f"http://127.0.0.1:{ports[1]}/", timeout=10).read()
         assert b"<html" in page.lower()
+        # no request beyond this machine (the page rerun sends asks Google for a font)
+        assert b"fonts.googleapis" not in page and b"fonts.gstatic" not in page
+        # no tag loads anything from elsewhere (a script the page adds only on app.rerun.io aside)
+        assert not re.findall(rb"""<(?:link|script|img)\b[^>]*(?:src|href)\s*=\s*["']https?://""", page), page[:2000]
+        # the viewer's own code comes through the same port, whole
+        scripts = re.findall(rb"""["'](\.?/?[\w./-]+\.(?:js|wasm))["']""", page)
+        assert scripts, page[:2000]
+        for name in scripts[:3]:
+            url = f"http://127.0.0.1:{ports[1]}/" + name.decode().lstrip("./")
+            with urllib.request.urlopen(url, timeout=30) as r:
+                assert r.status == 200 and len(r.read()) > 1000
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=30) == 0
     finally:

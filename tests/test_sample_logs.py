@@ -33,6 +33,7 @@ def digest(p: Path) -> dict:
     return {f.name: hashlib.sha256(f.read_bytes()).hexdigest() for f in files if f.is_file()}
 
 
+@pytest.mark.slow(25)
 def test_the_script_regenerates_the_samples_exactly(tmp_path):
     """From a cold numba cache (with fastmath, a cold and a warm cache once wrote other bytes)
     the bundled bytes, where this processor rounds the math functions as the one that made

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from sim import MEDUSA, limit_cycle
 from tests.conftest import run_cli
@@ -14,6 +15,7 @@ EXAMPLE5 = ["--vehicle", "medusa", "--a0", "66", "--da", "33", "--current-dir", 
             "--start-heading", "0", "--duration", "3000", "--radius", "10"]
 
 
+@pytest.mark.slow
 def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path):
     out = tmp_path / "sweep.parquet"
     res = run_cli("sweep", *EXAMPLE5, "--current-speed", f"0:{1.3 * V_F}", "--n", "800", "--block", "200",
@@ -35,6 +37,7 @@ def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path
     assert (tmp_path / "map.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_table_on_any_number_of_workers(tmp_path):
     args = [*EXAMPLE5, "--current-speed", f"0:{V_F}", "--dpsi-error-sd", "10", "--n", "300", "--block", "70",
             "--seed", "7", "--param-sd", "0.05"]

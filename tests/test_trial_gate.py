@@ -40,6 +40,7 @@ def _navigation_logs():
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not REALWORLD.is_dir(), reason="../shared/realworld is absent")
 def test_no_real_log_that_is_not_a_trial_gets_a_value_to_load():
     tried = refused = 0

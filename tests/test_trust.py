@@ -46,6 +46,7 @@ def readme_block() -> str:
     return m.group(1)
 
 
+@pytest.mark.slow(70)
 def test_the_readme_block_is_what_a_fresh_clone_prints_cold_warm_and_on_one_thread(tmp_path):
     """The README's first command, run as written from the checkout, with numba's cache
     cold (an empty NUMBA_CACHE_DIR), then warm, then warm on one thread."""
@@ -298,6 +299,7 @@ def test_make_samples_without_the_project_says_how_to_run_it():
     assert ".venv/bin/python sample_logs/make_samples.py" in res.stderr
 
 
+@pytest.mark.slow
 def test_two_replays_write_the_same_recording_data(tmp_path):
     """Not the same .rrd bytes (Rerun's chunk and row ids are time-based), but the same data,
     by the bundled `rerun rrd compare --unordered`; a different what-if is told apart."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -157,23 +158,80 @@ def _wait_listening(proc, errlog, host, bind, ports) -> None:
         time.sleep(0.1)
 
 
+# The page rerun's web server sends asks Google for a web font (its loading screen's); a
+# viewer served from a lab machine should make no request beyond it.
+_FONT_LINKS = re.compile(rb"<link\b[^>]*?//fonts\.(?:googleapis|gstatic)\.com[^>]*>", re.I)
+_HOP_HEADERS = {"connection", "transfer-encoding", "content-length", "keep-alive"}
+
+
+def _web_front(bind: str, web_port: int, inner_port: int):
+    """The web viewer served on (bind, web_port): each request passed to rerun's own web
+    server on a loopback port, and its HTML with the font links taken out (the viewer draws
+    with the fonts in its own code). The standard library's threading HTTP server, in a
+    daemon thread; returns it, to be shut down."""
+    import http.server
+    import threading
+    import urllib.error
+    import urllib.request
+
+    class Front(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):  # noqa: N802 (http.server's name)
+            req = urllib.request.Request(f"http://127.0.0.1:{inner_port}{self.path}",
+                                         headers={"Accept-Encoding": "identity"})
+            try:
+                with urllib.request.urlopen(req, timeout=60) as r:
+                    status, headers, body = r.status, r.headers, r.read()
+            except urllib.error.HTTPError as e:
+                status, headers, body = e.code, e.headers, e.read()
+            except OSError:
+                self.send_error(502, "the rerun web server does not answer")
+                return
+            if (headers.get("Content-Type") or "").startswith("text/html"):
+                body = _FONT_LINKS.sub(b"", body)
+            self.send_response(status)
+            for k, v in headers.items():
+                if k.lower() not in _HOP_HEADERS:
+                    self.send_header(k, v)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):  # the terminal stays for our own lines
+            pass
+
+    class Server(http.server.ThreadingHTTPServer):
+        address_family = socket.AF_INET6 if ":" in bind else socket.AF_INET
+        daemon_threads = True
+
+    srv = Server((bind, web_port), Front)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv
+
+
 def serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
     """Serve the finished recording with the bundled `rerun --serve-web` (its gRPC server and
-    web viewer) on `bind`, until Ctrl-C. The SDK's own serve_grpc listens on every interface
-    and has no address option, so it is not used."""
+    web viewer) on `bind`, until Ctrl-C; the web viewer's pages through `_web_front`. The
+    SDK's own serve_grpc listens on every interface and has no address option, so it is not
+    used."""
     from urllib.parse import quote
 
     exe = rerun_exe()
     if not exe:
         raise BadInputError("--serve: the `rerun` program is not installed beside auv-replay (pip install rerun-sdk)")
-    cmd = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port),
+    inner = _free_port()
+    cmd = [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(inner),
            str(rrd_path)]
     errlog = tempfile.TemporaryFile()  # a file, not a pipe: a server that talks for hours never blocks on it
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog,
                             start_new_session=True)
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
+    front = None
     try:
-        _wait_listening(proc, errlog, host, bind, (grpc_port, web_port))
+        _wait_listening(proc, errlog, host, bind, (grpc_port, inner))
+        try:
+            front = _web_front(bind, web_port, inner)
+        except OSError as exc:
+            raise BadInputError(f"--web-port {web_port}: cannot listen on {bind} ({exc.strerror or exc})") from None
         shown = f"[{host}]" if ":" in host else host
         grpc_url = f"rerun+http://{shown}:{grpc_port}/proxy"
         click.echo(f"auv-replay: serving {rrd_path} on {bind}: open http://{shown}:{web_port}/?url="
@@ -185,5 +243,8 @@ def serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
             return
         raise BadInputError(f"--serve: the rerun server stopped ({_last_line(errlog, proc)})")
     finally:
+        if front is not None:
+            front.shutdown()
+            front.server_close()
         _stop(proc)
         errlog.close()
