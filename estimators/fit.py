@@ -258,7 +258,7 @@ def _scale_parameter(fix) -> tuple[str, float]:
     return fix_name, fix_value
 
 
-def _optimise(prob, restart, short, starts, warnings):
+def _optimise(prob, restart, short, starts, warnings, progress=None):
     """(solution, converged). Three stages, each a least-squares problem on the same
     parameters:
     1. short segments, each restarted from the logged state: the turning geometry alone, the
@@ -270,11 +270,14 @@ def _optimise(prob, restart, short, starts, warnings):
        limit cycle, from the better of the two candidates."""
     try:
         best = None
-        for th0 in starts:
+        say = progress or (lambda msg: None)
+        for k, th0 in enumerate(starts, 1):
             s1 = least_squares(restart.fun, th0, jac=restart.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
             s2 = least_squares(short.fun, s1.x, jac=short.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
             if best is None or s2.cost < best.cost:
                 best = s2
+            say(f"short segments from start {k} of {len(starts)}: chi-square {2 * s2.cost:,.0f}")
+        say("the whole log's long segments (the drift, the current and the limit cycle)")
         sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=FINAL_NFEV, ftol=1e-10, xtol=1e-10)
         if sol.success:
             return sol, True
@@ -385,7 +388,8 @@ def _check_plausible(delay, radius, p, warnings) -> None:
 
 
 def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float = 120.0, burn_s: float = 3.0,
-        t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float | None = None) -> Fit:
+        t_from=None, t_to=None, initial: VehicleParams | None = None, arm: float | None = None,
+        progress=None) -> Fit:
     """Fit VehicleParams, a constant current (V_N, V_E) and the command delay to a log.
 
     The thruster arm L is fitted (it is felt only through the m_uv u v term of (6), so it is
@@ -413,7 +417,7 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         warnings.append(f"equation-error step failed ({exc}); started from MEDUSA's parameters")
     restart = _Restarts(p, K, min(20.0, segment_s), burn_s, arm)
     short = _WholeLog(p, K, min(20.0, segment_s), burn_s, arm)
-    sol, converged = _optimise(prob, restart, short, _grid_starts(restart, candidates, cur0), warnings)
+    sol, converged = _optimise(prob, restart, short, _grid_starts(restart, candidates, cur0), warnings, progress)
     params, cur, delay = prob.unpack(sol.x)
     se, stderr, log_cov = _covariances(prob, sol, params, fix_name)
     # the scale fixed by the chosen parameter (all but L scale together); K = 0.0036 is the fit's own

@@ -68,12 +68,13 @@ def _wrap_deg(d):
 
 
 def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = None, samples: int = 200,
-          seed: int = 0, controller_rate: float | None = 10.0, log_cov: dict | None = None) -> list[dict]:
+          seed: int = 0, controller_rate: float | None = 10.0, log_cov: dict | None = None,
+          done=None) -> list[dict]:
     """One row per pair: each quantity of QUANTITIES for the model itself, and its 2.5-97.5 %
     interval over `samples` draws (None without an uncertainty)."""
     draws = draw_params(params, stderr or {}, samples, seed, log_cov) if (stderr or log_cov) and samples > 0 else []
     runs = [(params, a0, da) for a0, da in level_pairs] + [(p, a0, da) for a0, da in level_pairs for p in draws]
-    cyc = limit_cycles(runs, controller_rate=controller_rate)
+    cyc = limit_cycles(runs, controller_rate=controller_rate, done=done)
     rows = []
     k = len(draws)
     for i, (a0, da) in enumerate(level_pairs):

@@ -97,9 +97,13 @@ def warn_plain(address: str) -> None:
             "start it with TLS (dask scheduler --tls-ca-file … --tls-cert … --tls-key …) and give tls://", address)
 
 
-def map_on_cluster(fn, shared, iterables, scheduler: str | None, workers: int | None, announce=None) -> list:
+def map_on_cluster(fn, shared, iterables, scheduler: str | None, workers: int | None, announce=None,
+                   done=None) -> list:
     """fn(shared, *args) for each args of zip(*iterables), on Dask, in order; `shared` is sent
-    to every worker once. `announce(n_workers, dashboard)` is told the cluster's size."""
+    to every worker once. `announce(n_workers, dashboard)` is told the cluster's size, and
+    `done(k, n)` each time one more result is in."""
+    from distributed import as_completed
+
     client, cluster = client_for(scheduler, workers)
     try:
         if announce is not None:
@@ -107,7 +111,13 @@ def map_on_cluster(fn, shared, iterables, scheduler: str | None, workers: int | 
         shared_f = client.scatter(shared, broadcast=True)
         columns = [list(it) for it in iterables]
         futs = client.map(fn, [shared_f] * len(columns[0]), *columns, pure=False, retries=1)
-        return client.gather(futs)
+        index = {f.key: i for i, f in enumerate(futs)}
+        out: list = [None] * len(futs)
+        for k, fut in enumerate(as_completed(futs), 1):
+            out[index[fut.key]] = fut.result()
+            if done is not None:
+                done(k, len(futs))
+        return out
     finally:
         client.close()
         if cluster is not None:

@@ -227,10 +227,11 @@ def _settled_from(t_up: np.ndarray, controller_rate: float | None) -> int | None
 
 
 def limit_cycles(runs: list[tuple[VehicleParams, float, float]], controller_rate: float | None = DEFAULT_CONTROLLER_RATE,
-                 dt: float = DEFAULT_DT, min_cycles: int = 20, block: int = 256) -> list[CycleSummary]:
+                 dt: float = DEFAULT_DT, min_cycles: int = 20, block: int = 256, done=None) -> list[CycleSummary]:
     """Limit cycles of many (params, a0, da) at once: each block of runs is one parallel
     `simulate_batch` (law 11 from rest, long enough for min_cycles settled periods), and
-    each run is averaged by limit_cycle's procedure over its whole settled periods."""
+    each run is averaged by limit_cycle's procedure over its whole settled periods.
+    `done(k, n)` is told after each block how many runs of n are done."""
     from .simulate import Scenario, simulate_batch
     from .simulate import TRAJ_COLUMNS
 
@@ -276,4 +277,6 @@ def limit_cycles(runs: list[tuple[VehicleParams, float, float]], controller_rate
             mean_speed = float(np.mean(np.hypot(seg[:, col["u"]], seg[:, col["v"]])))
             out[i] = CycleSummary(math.atan2(vy, vx), speed, period, mean_speed * period / (2 * math.pi), exc,
                                   2 * math.pi * v_max / r_min if r_min > 0 else math.inf)
+        if done is not None:
+            done(b + len(idx), len(order))
     return out

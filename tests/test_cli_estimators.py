@@ -63,6 +63,8 @@ def test_fit_writes_a_model_the_simulator_loads(tmp_path):
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert set(out) == FIT_KEYS and out["scale_fixed_by"] == {"K": 0.0036}
+    # its progress on stderr: each start of the first stage, then the whole log
+    assert "fit: short segments from start 1 of" in res.stderr and "fit: the whole log" in res.stderr
     params = VehicleParams.load(model)
     import math
 

@@ -15,6 +15,7 @@ def test_the_table_is_the_models_limit_cycle_at_every_pair(tmp_path):
     out = tmp_path / "table.csv"
     res = run_cli("levels", "--vehicle", "medusa", "--a0", "45,66", "--da", "15,33", "--json", "-o", out)
     assert res.returncode == 0, res.stderr
+    assert "levels: 4 of 4 limit cycles" in res.stderr  # the progress line, at least the last
     j = json.loads(res.stdout)
     rows = {(r["a0"], r["da"]): r for r in j["rows"]}
     assert set(rows) == {(45, 15), (45, 33), (66, 15), (66, 33)}  # every pair: Δa <= a0 and a0 + Δa <= 100

@@ -409,6 +409,42 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
     assert rrd.stat().st_size > 100_000
 
 
+def test_a_killed_serve_takes_its_server_with_it(tmp_path):
+    """SIGKILL leaves auv-replay no chance to stop the rerun server it started; the server is
+    told by the kernel (PR_SET_PDEATHSIG) and goes too. Before, it served on, at 75 % of a core."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    ports = []
+    for _ in range(2):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        ports.append(s.getsockname()[1])
+        s.close()
+    proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "replay", str(SAMPLES / "incident.mcap"), "--vehicle",
+                             "medusa", "--rrd", str(tmp_path / "k.rrd"), "--serve", "--grpc-port", str(ports[0]),
+                             "--web-port", str(ports[1]), "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert "serving" in proc.stderr.readline()
+        socket.create_connection(("127.0.0.1", ports[0]), timeout=5).close()  # the server is up
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stderr.close()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", ports[0]), timeout=0.5).close()
+        except OSError:
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail("the rerun server outlived the killed replay")
+
+
 def test_serve_on_a_port_in_use_is_one_line_before_the_work(tmp_path):
     import socket
 

@@ -21,6 +21,7 @@ def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path
     res = run_cli("sweep", *EXAMPLE5, "--current-speed", f"0:{1.3 * V_F}", "--n", "800", "--block", "200",
                   "--workers", "2", "-o", out, "--json", "--plot", tmp_path / "map.png", "--map-y", "start_bearing_deg")
     assert res.returncode == 0, res.stderr
+    assert "sweep: 4/4 blocks, 800 of 800 scenarios" in res.stderr  # the progress line, at least the last
     summ = json.loads(res.stdout)
     t = pd.read_parquet(out)
     assert len(t) == 800 and summ["n"] == 800

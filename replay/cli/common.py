@@ -91,6 +91,34 @@ def progress_printer(prefix: str = ""):
     return progress
 
 
+def every_2s(say):
+    """`done(k, n)` that passes on to `say(k, n, seconds)` at most every 2 s, and always the
+    last (k == n): a progress line for a long loop without a line per step."""
+    t0 = time.perf_counter()
+    last = [t0]
+
+    def done(k: int, n: int) -> None:
+        now = time.perf_counter()
+        if k < n and now - last[0] < 2.0:
+            return
+        last[0] = now
+        say(k, n, now - t0)
+
+    return done
+
+
+def counting(prefix: str, noun: str):
+    """`done(k, n)`: "PREFIX k of n NOUN, R/s, about S s left" on stderr, at most every 2 s."""
+    progress = progress_printer(prefix)
+
+    def say(k, n, el):
+        rate = k / el if el > 0 else 0.0
+        left = f", about {(n - k) / rate:.0f} s left" if 0 < k < n and rate > 0 else ""
+        progress(f"{k:,} of {n:,} {noun}, {rate:,.0f}/s{left}")
+
+    return every_2s(say)
+
+
 _state = {"json_emitted": False}  # a command printed its JSON object: a refusal after it adds none
 
 

@@ -7,7 +7,7 @@ import click
 
 from ..errors import BadInputError
 from ..io_util import check_output
-from .common import check_inputs, dumps, emit_json, estimate
+from .common import check_inputs, dumps, emit_json, estimate, progress_printer
 from .help import Num, command, option
 from .options import OUTPUT, json_option, log_argument, log_options, open_log_from, stack, verbosity
 
@@ -90,8 +90,13 @@ def register(group):
         check_inputs(log_paths)
         fix_map = parse_fix(fix)
         out = check_output(output, (".json",), inputs=log_paths)[0] if output else None
+        progress = progress_printer("fit: ")
+        progress(f"ingesting {', '.join(log_paths)}")
         res = open_log_from(log_paths, **log_opts)
-        f = estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to, arm=arm)
+        progress(f"fitting the model and the current to {len(res.table):,} rows")
+        f = estimate(run_fit, res.table, fix=fix_map, segment_s=segment, t_from=t_from, t_to=t_to, arm=arm,
+                     progress=progress)
+        progress("done")
         if out is not None:
             write_model(out, f, res.table)
         if as_json:

@@ -10,7 +10,7 @@ import click
 
 from ..errors import BadInputError
 from ..io_util import check_output
-from .common import check_inputs, controller_rate as parse_rate, emit_json, estimate, rate_text
+from .common import check_inputs, controller_rate as parse_rate, counting, emit_json, estimate, rate_text
 from .help import Num, command, option
 from .options import (CONTROLLER, MODEL, OUTPUT, PLOT_FORMATS, controller_rate_option, deprecated, aliased,
                       json_option, model_choice, model_options, param_sd_option, plot_option, seed_option, stack,
@@ -204,7 +204,8 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     cal_phases = calibrated_phases(log_path) if log_path else []
     extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
     check_budget(len(grid) + len(extra), n, int(max_cycles))
-    rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov)
+    rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov,
+                        done=counting("levels: ", "limit cycles"))
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
     tested = tested_levels(spec) + extra
     lv.mark_extrapolated(rows, tested)

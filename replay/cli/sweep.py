@@ -10,7 +10,8 @@ import click
 
 from ..errors import BadInputError
 from ..io_util import check_output
-from .common import check_scheduler, controller_rate as parse_rate, emit_json, is_quiet
+from .common import (check_scheduler, controller_rate as parse_rate, emit_json, every_2s, is_quiet,
+                     progress_printer)
 from .help import Num, command, option
 from .options import (CONTROLLER, OUTPUT, PLOT_FORMATS, cluster_options, controller_rate_option, json_option,
                       model_choice, model_options, param_sd_option, plot_option, seed_option, stack, verbosity)
@@ -125,11 +126,30 @@ def make_spec(o, params, rate, spec_name):
     return spec, lc
 
 
+def block_progress(sizes: list[int]):
+    """`done(k, n)` for the blocks: a line on stderr at most every 2 s (and the last), with
+    the scenarios done, their rate and the time left; silent under -q."""
+    progress = progress_printer("sweep: ")
+
+    def say(k, n, el):
+        m = sum(sizes[:k]) if k < n else sum(sizes)  # the blocks are of one size but the last
+        rate = m / el if el > 0 else 0.0
+        left = f", about {(sum(sizes) - m) / rate:.0f} s left" if k < n and rate > 0 else ""
+        progress(f"{k}/{n} blocks, {m:,} of {sum(sizes):,} scenarios, {rate:,.0f}/s{left}")
+
+    return every_2s(say)
+
+
 def run_blocks(spec, seed: int, sizes: list[int], scheduler, workers) -> list:
     from sim.montecarlo import run_block
 
+    done = block_progress(sizes)
     if scheduler == "synchronous":
-        return [run_block(spec, seed, i, m) for i, m in enumerate(sizes)]
+        out = []
+        for i, m in enumerate(sizes):
+            out.append(run_block(spec, seed, i, m))
+            done(i + 1, len(sizes))
+        return out
     from ..cluster import map_on_cluster
 
     quiet = is_quiet()
@@ -140,7 +160,7 @@ def run_blocks(spec, seed: int, sizes: list[int], scheduler, workers) -> list:
                        + (f"; dashboard {link}" if link else ""), err=True)
 
     return map_on_cluster(run_block, spec, ([seed] * len(sizes), list(range(len(sizes))), sizes), scheduler,
-                          int(workers) if workers else None, announce)
+                          int(workers) if workers else None, announce, done)
 
 
 def summary_lines(summ, o, lc, spec, n, wall, out) -> list[str]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -208,6 +209,16 @@ def _web_front(bind: str, web_port: int, inner_port: int):
     return srv
 
 
+def _die_with_parent() -> None:
+    """Run in the server's process before it starts: it gets a SIGTERM when this process dies,
+    however it dies (killed with SIGKILL, nothing here can stop it; a server left behind so
+    served on, at 75 % of a core)."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG (Linux)
+
+
 def serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
     """Serve the finished recording with the bundled `rerun --serve-web` (its gRPC server and
     web viewer) on `bind`, until Ctrl-C; the web viewer's pages through `_web_front`. The
@@ -223,7 +234,7 @@ def serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
            str(rrd_path)]
     errlog = tempfile.TemporaryFile()  # a file, not a pipe: a server that talks for hours never blocks on it
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errlog,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_die_with_parent)
     host = "127.0.0.1" if bind in ("0.0.0.0", "::", "") else bind
     front = None
     try:
