@@ -13,9 +13,10 @@ from sim.sensors import SensorConfig, sense
 
 def pytest_collection_modifyitems(items):
     """The slow tests first, the longest (`slow(SECONDS)`) before the others (a stable sort
-    keeps the rest in file order): xdist hands tests
-    out in collection order, and a long test handed out last kept one worker busy alone for
-    a minute while the other sat idle."""
+    keeps the rest in file order): with xdist's worksteal, a worker that runs out takes the
+    other's last tests, so the short ones at the end even the two out, and no long test is
+    left to start when one worker is already idle."""
+
     def seconds(item):
         mark = item.get_closest_marker("slow")
         return 0.0 if mark is None else float(mark.args[0]) if mark.args else 10.0

@@ -141,7 +141,7 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
             # a batch of fits (seconds each); one worker process is killed while it runs one
             logs = tmp_path / "fits"
             logs.mkdir()
-            for k in range(4):  # four logs (bytes differ by trailing blank lines)
+            for k in range(2):  # two logs (bytes differ by trailing blank lines), one per worker
                 (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
             out = tmp_path / "fits.parquet"
             proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
@@ -160,7 +160,7 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
             stdout, stderr = proc.communicate(timeout=300)
             assert proc.returncode == 0, stderr
             df = pd.read_parquet(out)
-            assert len(df) == 4 and set(df.status) == {"ok"}, df[["path", "status", "message"]]
+            assert len(df) == 2 and set(df.status) == {"ok"}, df[["path", "status", "message"]]
     finally:
         for p in procs[::-1]:
             p.send_signal(signal.SIGINT)

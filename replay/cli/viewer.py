@@ -30,6 +30,19 @@ def rerun_exe() -> str | None:
     return str(ours) if ours.exists() else shutil.which("rerun")
 
 
+def rerun_binary() -> str | None:
+    """The viewer's own program, not the `rerun` script that starts it as a child (a signal
+    to the script leaves the program running): what rerun_cli's script itself would run."""
+    if os.environ.get("RERUN_CLI_PATH"):
+        return os.environ["RERUN_CLI_PATH"]
+    try:
+        import rerun_cli
+    except ImportError:
+        return rerun_exe()
+    binary = Path(rerun_cli.__file__).parent / "rerun"
+    return str(binary) if binary.is_file() else rerun_exe()
+
+
 def rerun_command() -> str:
     """How to start the viewer from this shell: `rerun` where the PATH finds ours, else the
     path of the one installed beside this Python (relative when it is below the current
@@ -226,7 +239,7 @@ def serve(rrd_path: Path, bind: str, grpc_port: int, web_port: int) -> None:
     used."""
     from urllib.parse import quote
 
-    exe = rerun_exe()
+    exe = rerun_binary()
     if not exe:
         raise BadInputError("--serve: the `rerun` program is not installed beside auv-replay (pip install rerun-sdk)")
     inner = _free_port()
