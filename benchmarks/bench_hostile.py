@@ -29,7 +29,7 @@ SAMPLES = ROOT / "sample_logs"
 
 
 def run(args, cwd, timeout=600, env=None):
-    """(exit code, peak RSS MiB, wall s, last stderr line) of `auv-replay ARGS`."""
+    """(exit code, peak RSS MiB, wall s, last stderr line, stdout) of `auv-replay ARGS`."""
     wrapper = ("import subprocess,sys,resource;p=subprocess.run(sys.argv[1:]);"
                "sys.stdout.write('\\n'+str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss));"
                "sys.exit(p.returncode)")
@@ -38,10 +38,11 @@ def run(args, cwd, timeout=600, env=None):
         res = subprocess.run([sys.executable, "-c", wrapper, sys.executable, "-m", "replay.cli", *map(str, args)],
                              capture_output=True, text=True, cwd=cwd, timeout=timeout, env={**os.environ, **(env or {})})
     except subprocess.TimeoutExpired:
-        return None, float("nan"), time.perf_counter() - t0, f"still running after {timeout} s"
+        return None, float("nan"), time.perf_counter() - t0, f"still running after {timeout} s", ""
     wall = time.perf_counter() - t0
     err = [ln for ln in res.stderr.splitlines() if ln.strip() and not ln.startswith("auv-replay: [")]
-    return res.returncode, int(res.stdout.strip().splitlines()[-1]) / 1024, wall, (err[-1] if err else "")[:160]
+    out = res.stdout.rsplit("\n", 1)
+    return res.returncode, int(out[-1]) / 1024, wall, (err[-1] if err else "")[:160], out[0]
 
 
 def _trial(d: Path, name="trial.csv") -> Path:
@@ -126,15 +127,13 @@ def row6_levels_beyond_budget(d):
 
 
 def row7_formula_names(d):
-    logs = d / "logs"
-    logs.mkdir()
-    _trial(logs, "=HYPERLINK(x).csv")
-    return ["batch", "calibrate", logs, "-o", d / "s.parquet", "--csv", d / "s.csv", "--scheduler", "synchronous"]
+    _trial(d, "=HYPERLINK(x).csv")
+    return ["batch", "calibrate", "=HYPERLINK(x).csv", "-o", d / "s.parquet", "--csv", "--scheduler", "synchronous"]
 
 
-def row8_escape_in_column(d):
-    p = d / "esc.csv"
-    p.write_text("t,x,y,\x1b]52;c;aGVsbG8=\x07\x1b[2J\n0,0,0,1\n1,1,1,1\n")
+def row8_escapes_in_a_file_name(d):
+    p = d / "run\x1b]52;c;aGVsbG8=\x07\x1b[2J.csv"  # an OSC-52 clipboard write and a screen clear
+    p.write_text("t,x,y\n0,0,0\n1,1,1\n")
     return ["info", p]
 
 
@@ -253,8 +252,29 @@ def main() -> None:
             continue
         with tempfile.TemporaryDirectory(prefix="bench-hostile.") as tmp:
             args = case(Path(tmp))
-            rc, peak, wall, last = run(args, tmp)
-        print(f"{case.__name__:<36} {rc!s:>4} {peak:>9.0f} {wall:>7.1f}  {last}")
+            rc, peak, wall, last, out = run(args, tmp)
+            seen = _outcome(Path(tmp), out)
+        print(f"{case.__name__:<36} {rc!s:>4} {peak:>9.0f} {wall:>7.1f}  {seen or last}")
+
+
+def _outcome(d: Path, stdout: str) -> str:
+    """What a batch wrote (its summary's rows), or what was printed, in a few words."""
+    if (d / "s.parquet").exists():
+        import pandas as pd
+
+        df = pd.read_parquet(d / "s.parquet")
+        cells = "; ".join(f"{Path(p).name}: {st}" + (f" (vehicle {v!r})" if isinstance(v, str) and v else "")
+                          for p, st, v in zip(df.path, df.status, df.get("vehicle", [None] * len(df))))
+        csv = d / "s.csv"
+        if csv.exists():
+            cells += " | CSV cell: " + csv.read_text().splitlines()[1].split(",")[0]
+        return f"{len(df)} row(s): {cells}"[:200]
+    if stdout.strip():
+        text = stdout.strip().splitlines()
+        shown = [ln.strip() for ln in text if "\\x1b" in ln] or text[:1]
+        raw = any("\x1b" in ln for ln in text)
+        return ("RAW ESCAPES on stdout; " if raw else "") + "stdout: " + " / ".join(shown)[:150]
+    return ""
 
 
 if __name__ == "__main__":

@@ -25,10 +25,10 @@ EXAMPLES = (
 )
 
 
-# About two minutes of this 2-core machine (the bench: ~700 limit cycles/s), and a few
-# hundred MiB: the runs' list, their parameter draws and one block of trajectories at a time.
+# About two and a half minutes of this 2-core machine (measured: 700-730 limit cycles a
+# second, 16,842 in 24 s and 56,000 in 77 s), and about 500 MiB.
 MAX_CYCLES = 100_000
-CYCLE_BYTES = 400  # the runs' list and the draws, per limit cycle (measured: ~250)
+CYCLE_BYTES = 1100  # the runs, their draws and results, per limit cycle (measured: 1.1 KB above ~400 MiB)
 
 
 def _options(f):
@@ -179,7 +179,7 @@ def check_budget(n_pairs: int, samples: int, max_cycles: int) -> None:
     if total > max_cycles:
         raise BadInputError(
             f"--a0 x --da give {n_pairs:,} pairs, and with --samples {samples} that is {total:,} limit cycles (about "
-            f"{total / 700 / 60:,.0f} min at ~700 a second here, {total * CYCLE_BYTES / 2**20:,.0f} MiB); the budget is "
+            f"{total / 700 / 60:,.0f} min at ~700 a second here, {400 + total * CYCLE_BYTES / 2**20:,.0f} MiB); the budget is "
             f"{max_cycles:,}: coarsen the grid, lower --samples, or raise --max-cycles")
 
 
