@@ -220,9 +220,6 @@ def _open_reader(folder: Path, label: str, rec: Recovery):
     from rosbags.rosbag2 import Reader
 
     meta = folder / "metadata.yaml"
-    if meta.is_file() and meta.stat().st_size > MAX_METADATA_BYTES:
-        raise BadInputError(f"{meta}: {meta.stat().st_size / 2**20:.0f} MiB, more than a rosbag2 metadata.yaml holds "
-                            f"({MAX_METADATA_BYTES >> 20} MiB at most); not read")
     comp = _compression(meta) if meta.is_file() else None
     if comp is not None and comp[2] == "sqlite3":
         # rosbags inflates compressed bags unbounded (a 98 KB message to 6.1 GB, a 1.4 MB
@@ -399,6 +396,10 @@ def read_rosbag2(folder: Path, overrides: Overrides):
     decoded (rosbags' typestore, with the bag's own message definitions), then assembled."""
     label = str(folder)
     rec = Recovery()
+    meta = folder / "metadata.yaml"
+    if meta.is_file() and meta.stat().st_size > MAX_METADATA_BYTES:  # before a byte of it is read
+        raise BadInputError(f"{meta}: {meta.stat().st_size / 2**20:.0f} MiB, more than a rosbag2 metadata.yaml holds "
+                            f"({MAX_METADATA_BYTES >> 20} MiB at most); not read")
     if _is_mcap_storage(folder):
         return _read_mcap_storage(folder, overrides, label, rec)
     reader, tmpdir = _open_reader(folder, label, rec)
