@@ -116,3 +116,20 @@ def test_a_sweep_beyond_a_workers_memory_is_refused_before_work():
     res = run_cli("sweep", "--vehicle", "medusa", "--n", "500", "--duration", "1e6", "-o", "/tmp/never.parquet")
     assert res.returncode == 2 and "GiB" in res.stderr and "--block" in res.stderr, res.stderr
     assert time.monotonic() - t0 < 30 and not Path("/tmp/never.parquet").exists()
+
+
+def test_a_sweep_beyond_its_table_or_time_budget_is_refused_before_work(tmp_path):
+    """Before: `--n 100000000` started, its table past this machine's memory, and `--n 1000000
+    --duration 3000` was 40 minutes of work without a word. Now each is one line, at once,
+    with the estimate and the way out; within the raised budget the same sweep runs."""
+    import time
+
+    t0 = time.monotonic()
+    res = run_cli("sweep", "--vehicle", "medusa", "--n", "100000000", "-o", tmp_path / "a.parquet")
+    assert res.returncode == 2 and "GiB" in res.stderr and "--seed" in res.stderr, res.stderr
+    res = run_cli("sweep", "--vehicle", "medusa", "--n", "1000000", "--duration", "3000", "-o", tmp_path / "b.parquet")
+    assert res.returncode == 2 and "simulated seconds" in res.stderr and "--max-simulated" in res.stderr, res.stderr
+    assert time.monotonic() - t0 < 30 and not list(tmp_path.iterdir())
+    args = ["sweep", "--vehicle", "medusa", "--n", "20", "--duration", "300", "--scheduler", "synchronous"]
+    assert run_cli(*args, "--max-simulated", "5999", "-o", tmp_path / "c.parquet").returncode == 2
+    assert run_cli(*args, "--max-simulated", "6000", "-o", tmp_path / "c.parquet").returncode == 0

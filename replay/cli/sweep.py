@@ -18,6 +18,10 @@ from .options import (CONTROLLER, OUTPUT, PLOT_FORMATS, cluster_options, control
 
 SCENARIOS = "Scenarios (each drawn uniformly from LO:HI)"
 BLOCK_BUDGET = 2 * 2**30  # bytes one block of a sweep may hold
+TABLE_BUDGET = 2 * 2**30  # bytes the whole table may hold in this process
+ROW_BYTES = 300  # a scenario's row: ~100 B in the frame, three times that while it is joined and written
+SIM_RATE = 1.3e6  # simulated seconds a second on this 2-core machine (benchmarks/bench_sim.py: 1.2-1.6 M)
+MAX_SIMULATED = 1e9  # scenarios x duration: about 13 minutes here
 INPUTS = ("current_speed", "current_dir_deg", "dpsi_error_deg", "start_distance", "start_bearing_deg",
           "start_heading_deg")
 EXAMPLES = (
@@ -59,6 +63,10 @@ def _options(f):
         seed_option("the scenarios: the same table on any number of workers"),
         option("--block", type=Num(1, 100000, integer=True), default=500, show_default=True, section="Cluster (Dask)",
                help="Scenarios per Dask task."),
+        option("--max-simulated", "max_simulated", type=Num(1, 1e15, unit="s"), default=MAX_SIMULATED,
+               show_default=True, section=SCENARIOS,
+               help="Most simulated seconds (--n x --duration) to run; more is refused before any work, with the "
+                    "estimate [s]."),
         cluster_options,
         option("-o", "--output", required=True, type=click.Path(dir_okay=False), metavar="OUT.parquet",
                section=OUTPUT, help="One row per scenario."),
@@ -83,6 +91,22 @@ def value_range(text: str | None, option: str, scale: float = 1.0) -> tuple[floa
     if hi < lo:
         raise BadInputError(f"{option} {text!r}: HI below LO")
     return lo * scale, hi * scale
+
+
+def check_budget(n: int, duration: float, max_simulated: float) -> None:
+    """A sweep whose table would not fit this process, or whose work is beyond the budget,
+    is refused before any work, with the estimate."""
+    table = n * ROW_BYTES
+    if table > TABLE_BUDGET:
+        raise BadInputError(f"--n {n:,}: the table would hold about {table / 2**30:.1f} GiB here ({ROW_BYTES} B a "
+                            f"scenario), beyond {TABLE_BUDGET / 2**30:.0f} GiB; run it as several sweeps of --n "
+                            f"{TABLE_BUDGET // ROW_BYTES:,} or less, each with its own --seed")
+    work = n * duration
+    if work > max_simulated:
+        raise BadInputError(f"--n {n:,} x --duration {duration:g} s is {work:.3g} simulated seconds, about "
+                            f"{work / SIM_RATE / 3600:,.1f} h on this machine's two cores (~{SIM_RATE / 1e6:.1f} M a "
+                            f"second); the budget is {max_simulated:.3g}: lower --n or --duration, or raise "
+                            "--max-simulated (more workers on a cluster divide the time)")
 
 
 def check_blocks(duration: float, n: int, block: int) -> list[int]:
@@ -207,6 +231,7 @@ def run(o) -> None:
     rate = parse_rate(o["controller_rate"])
     spec, lc = make_spec(o, params, rate, spec_name)
     n = int(o["n_scenarios"])
+    check_budget(n, float(o["duration"]), float(o["max_simulated"]))
     sizes = check_blocks(float(o["duration"]), n, int(o["block"]))
     t0 = time.perf_counter()
     table = pd.concat(run_blocks(spec, int(o["seed"]), sizes, o["scheduler"], o["workers"]), ignore_index=True)
