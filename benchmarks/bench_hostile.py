@@ -188,24 +188,9 @@ def row11_huge_metadata(d):
 
 
 def row11_40k_topics(d):
-    folder = d / "bag"
-    folder.mkdir()
-    con = sqlite3.connect(folder / "bag_0.db3")
-    con.executescript(
-        "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT, type TEXT, serialization_format TEXT, "
-        "offered_qos_profiles TEXT, type_description_hash TEXT);"
-        "CREATE TABLE message_definitions(id INTEGER PRIMARY KEY, topic_type TEXT, encoding TEXT, "
-        "encoded_message_definition TEXT, type_description_hash TEXT);"
-        "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER, timestamp INTEGER, data BLOB);")
-    n = 40_000
-    con.executemany("INSERT INTO topics VALUES (?,?,?,?,?,?)", [(i + 1, f"/t{i}", f"p{i}/msg/T{i}", "cdr", "", "")
-                                                                  for i in range(n)])
-    con.executemany("INSERT INTO message_definitions VALUES (?,?,?,?,?)",
-                    [(i + 1, f"p{i}/msg/T{i}", "ros2msg", "float64 x\n" * 50, "") for i in range(n)])
-    con.executemany("INSERT INTO messages VALUES (?,?,?,?)", [(i + 1, i + 1, 10**18 + i, bytes(8)) for i in range(n)])
-    con.commit()
-    con.close()
-    return ["info", folder]
+    from tests.test_hostile import many_topics_bag
+
+    return ["info", many_topics_bag(d / "bag", 40_000)]
 
 
 def row12_dollar_name_pdf(d):

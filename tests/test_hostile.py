@@ -272,17 +272,13 @@ def test_rosbag2_mcap_storage_bombs_stay_bounded(bombs, tmp_path):
     assert rc == 0, err
 
 
-def test_a_bag_of_40000_typed_topics_is_read_in_seconds_and_named_in_one_short_line(tmp_path):
-    """A rosbag2 sqlite3 store (as rosbag2 lays it out) of 40,000 topics, each with its own
-    type and stored definition. Before: 5 min 25 s registering every type, then an error line
-    of 1.2 MB listing them all. Now only the planned topics' types are parsed, and the
-    error names a few and counts the rest."""
+def many_topics_bag(folder: Path, n: int) -> Path:
+    """A rosbag2 sqlite3 store as rosbag2 lays it out, of n topics each with its own type,
+    stored definition and one message (no metadata.yaml)."""
     import sqlite3
-    import time
 
-    folder = tmp_path / "many_topics"
     folder.mkdir()
-    con = sqlite3.connect(folder / "many_topics_0.db3")
+    con = sqlite3.connect(folder / f"{folder.name}_0.db3")
     con.executescript(
         "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, serialization_format "
         "TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL, type_description_hash TEXT NOT NULL);"
@@ -290,7 +286,6 @@ def test_a_bag_of_40000_typed_topics_is_read_in_seconds_and_named_in_one_short_l
         "encoded_message_definition TEXT NOT NULL, type_description_hash TEXT NOT NULL);"
         "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, "
         "data BLOB NOT NULL);")
-    n = 40_000
     con.executemany("INSERT INTO topics VALUES (?,?,?,?,?,?)",
                     [(i + 1, f"/t{i}", f"pkg{i}/msg/T{i}", "cdr", "", "") for i in range(n)])
     con.executemany("INSERT INTO message_definitions VALUES (?,?,?,?,?)",
@@ -298,6 +293,17 @@ def test_a_bag_of_40000_typed_topics_is_read_in_seconds_and_named_in_one_short_l
     con.executemany("INSERT INTO messages VALUES (?,?,?,?)", [(i + 1, i + 1, 10**18 + i, bytes(8)) for i in range(n)])
     con.commit()
     con.close()
+    return folder
+
+
+def test_a_bag_of_40000_typed_topics_is_read_in_seconds_and_named_in_one_short_line(tmp_path):
+    """A rosbag2 sqlite3 store (as rosbag2 lays it out) of 40,000 topics, each with its own
+    type and stored definition. Before: 5 min 25 s registering every type, then an error line
+    of 1.2 MB listing them all. Now only the planned topics' types are parsed, and the
+    error names a few and counts the rest."""
+    import time
+
+    folder = many_topics_bag(tmp_path / "many_topics", 40_000)
     t0 = time.perf_counter()
     rc, err, _ = run_bounded(["info", folder], tmp_path)
     assert time.perf_counter() - t0 < 60 and rc == 2 and "Traceback" not in err, err[:500]

@@ -360,12 +360,7 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
     import sys
     import urllib.request
 
-    ports = []
-    for _ in range(2):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        ports.append(s.getsockname()[1])
-        s.close()
+    ports = two_free_ports()
     rrd = tmp_path / "served.rrd"
     proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "replay", str(SAMPLES / "incident.mcap"), "--vehicle",
                              "medusa", "--rrd", str(rrd), "--serve", "--grpc-port", str(ports[0]), "--web-port",
@@ -409,6 +404,18 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
     assert rrd.stat().st_size > 100_000
 
 
+def two_free_ports() -> list[int]:
+    import socket
+
+    ports = []
+    for _ in range(2):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        ports.append(s.getsockname()[1])
+        s.close()
+    return ports
+
+
 def test_a_killed_serve_takes_its_server_with_it(tmp_path):
     """SIGKILL leaves auv-replay no chance to stop the rerun server it started; the server is
     told by the kernel (PR_SET_PDEATHSIG) and goes too. Before, it served on, at 75 % of a core."""
@@ -417,12 +424,7 @@ def test_a_killed_serve_takes_its_server_with_it(tmp_path):
     import sys
     import time
 
-    ports = []
-    for _ in range(2):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        ports.append(s.getsockname()[1])
-        s.close()
+    ports = two_free_ports()
     proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "replay", str(SAMPLES / "incident.mcap"), "--vehicle",
                              "medusa", "--rrd", str(tmp_path / "k.rrd"), "--serve", "--grpc-port", str(ports[0]),
                              "--web-port", str(ports[1]), "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
