@@ -1,4 +1,5 @@
-"""`auv-replay simulate`: output file, option errors and exit codes, through the real entry point."""
+"""`auv-replay simulate`: output file, option errors and exit codes, through the console entry
+point (in this process, as conftest.run_cli does; `--version` in a process of its own)."""
 import math
 import subprocess
 import sys
@@ -7,14 +8,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "replay.cli", *args], capture_output=True, text=True, cwd=cwd)
+from tests.conftest import run_cli
 
 
 def test_version():
-    res = run_cli("--version")
+    res = subprocess.run([sys.executable, "-m", "replay.cli", "--version"], capture_output=True, text=True)
     assert res.returncode == 0 and "0.1.0" in res.stdout
+    assert run_cli("--version").stdout == res.stdout
 
 
 def test_simulate_writes_the_canonical_csv(tmp_path):
@@ -102,7 +102,6 @@ def test_simulate_writes_a_ros2_mission_log_with_sensor_models(tmp_path):
     assert md["params"]["m_u"] == 37.0 and md["sensors"]["gps_noise_m"] == 0.2
 
 
-@pytest.mark.slow
 def test_the_seed_makes_runs_reproducible(tmp_path):
     a, b, c = (tmp_path / n for n in ("a.mcap", "b.mcap", "c.mcap"))
     for path, seed in ((a, 1), (b, 1), (c, 2)):
