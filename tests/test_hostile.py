@@ -13,11 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import run_cli
+
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "sample_logs"
 
 
 def cli(*args, cwd, timeout=60):
+    """The CLI in a process of its own, for the inputs that once hung it (devices, FIFOs) and
+    its warnings as a fresh interpreter shows them; the rest run in this process (run_cli)."""
     return subprocess.run([sys.executable, "-m", "replay.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=timeout)
 
@@ -43,7 +47,7 @@ def logs(tmp_path):
 def test_an_output_onto_an_input_is_refused_before_any_work(logs, make, cmd):
     make(logs)
     before = {p.name: digest(p) for p in logs.iterdir() if p.is_file()}
-    res = cli(*cmd, cwd=logs)
+    res = run_cli(*cmd, cwd=logs)
     assert res.returncode == 2, res.stderr
     assert "would be overwritten" in res.stderr and "Traceback" not in res.stderr
     assert {p.name: digest(p) for p in logs.iterdir() if p.is_file()} == before
@@ -417,8 +421,7 @@ def small_tmpfs(tmp_path):
 def test_a_full_disk_is_one_line_and_leaves_nothing(small_tmpfs, tmp_path):
     """Before: exit 0, 'wrote …', and a file rerun could not read ('Missing RRD footer')."""
     # the model is given (no fit): the test is of the recording's write
-    res = cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", small_tmpfs / "x.rrd", cwd=tmp_path,
-              timeout=300)
+    res = run_cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", small_tmpfs / "x.rrd", cwd=tmp_path)
     assert res.returncode == 2, res.stderr
     assert "no space left" in res.stderr and "x.rrd" in res.stderr and "Traceback" not in res.stderr
     assert [ln for ln in res.stderr.splitlines() if not ln.startswith("auv-replay: [")] == \
@@ -435,7 +438,7 @@ def test_a_read_only_folder_is_refused_before_the_work(tmp_path):
         if os.geteuid() == 0:
             pytest.skip("root ignores folder permissions and no read-only mount can be made here")
     try:
-        r = cli("replay", SAMPLES / "incident.mcap", "--rrd", ro / "x.rrd", cwd=tmp_path, timeout=60)
+        r = run_cli("replay", SAMPLES / "incident.mcap", "--rrd", ro / "x.rrd", cwd=tmp_path)
         assert r.returncode == 2 and "cannot write in folder" in r.stderr, r.stderr
         assert "ingesting" not in r.stderr  # refused before any work (before: 25.6 s, then exit 1)
     finally:
@@ -444,7 +447,7 @@ def test_a_read_only_folder_is_refused_before_the_work(tmp_path):
 
 def test_the_recording_is_whole_under_its_final_name(tmp_path):
     rrd = tmp_path / "r.rrd"
-    res = cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", rrd, cwd=tmp_path, timeout=300)
+    res = run_cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", rrd, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
                             capture_output=True, text=True, timeout=120)
