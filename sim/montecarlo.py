@@ -109,6 +109,7 @@ def summary(table: pd.DataFrame, level: float = 0.95) -> dict:
     return {
         "n": n, "successes": k, "p_success": k / n if n else math.nan, "p_success_ci": [lo, hi],
         "time_to_radius_quantiles_s": {str(p): float(ttr.quantile(p)) for p in q} if len(ttr) else None,
+        "time_to_radius_n": int(len(ttr)),  # the quantiles are of these runs only: those that got there
         "final_radius_quantiles_m": {str(p): float(table.final_radius_m.quantile(p)) for p in q},
         "worst": worst[["block", "scenario", "current_speed", "current_dir_deg", "dpsi_error_deg", "start_distance",
                         "distance_at_end_m"]].to_dict("records"),

@@ -25,6 +25,8 @@ def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path
     summ = json.loads(res.stdout)
     t = pd.read_parquet(out)
     assert len(t) == 800 and summ["n"] == 800
+    # the time quantiles are of the runs that got there, and say how many those are
+    assert summ["time_to_radius_n"] == int(t.time_to_radius_s.notna().sum()) < 800
     ratio = t.current_speed / V_F
     for lo, hi in ((0.05, 0.15), (0.35, 0.45), (0.65, 0.75)):  # 0.1, 0.4 and 0.7 V_f: home, every one
         assert t[(ratio > lo) & (ratio < hi)].success.all()
@@ -50,6 +52,8 @@ def test_the_same_seed_gives_the_same_table_on_any_number_of_workers(tmp_path):
         tables.append(pd.read_parquet(out))
     for t in tables[1:]:
         pd.testing.assert_frame_equal(t, tables[0], check_exact=True)
+    arrived = int(tables[0].time_to_radius_s.notna().sum())
+    assert f"time to 10 m, of the {arrived:,} of 300 that got there:" in res.stdout, res.stdout
     other = tmp_path / "other.parquet"
     run_cli("sweep", *args[:-4], "--seed", "8", "--param-sd", "0.05", "--scheduler", "synchronous", "-o", other)
     assert not pd.read_parquet(other).current_speed.equals(tables[0].current_speed)

@@ -196,7 +196,8 @@ def summary_lines(summ, o, lc, spec, n, wall, out) -> list[str]:
              f"P(home: within {radius:g} m by {o['deadline'] or duration:g} s, and staying) = {summ['p_success']:.3f} "
              f"(95 % CI {lo:.3f} … {hi:.3f})"]
     if q:
-        lines.append(f"time to {radius:g} m: 5 % {q['0.05']:.0f} s, median {q['0.5']:.0f} s, 95 % {q['0.95']:.0f} s")
+        lines.append(f"time to {radius:g} m, of the {summ['time_to_radius_n']:,} of {n:,} that got there: "
+                     f"5 % {q['0.05']:.0f} s, median {q['0.5']:.0f} s, 95 % {q['0.95']:.0f} s")
     lines.append(f"final orbit radius: median {fq['0.5']:.1f} m, 95 % {fq['0.95']:.1f} m")
     for w in summ["worst"][:3]:
         lines.append(f"worst: block {w['block']} scenario {w['scenario']}: current {100 * w['current_speed']:.1f} cm/s "
