@@ -67,3 +67,15 @@ def test_bad_sweep_input_is_one_line(tmp_path):
         res = run_cli("sweep", *args)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and msg in res.stderr, res.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_the_worst_cases_give_the_onboard_error_against_the_model(tmp_path):
+    """Before: "Δψ̂ error +0.0°" with --dpsi 5° off the model (only the drawn part was shown)."""
+    import math
+
+    model = math.degrees(limit_cycle(MEDUSA, 66, 33, controller_rate=10.0).delta_psi)
+    res = run_cli("sweep", "--vehicle", "medusa", "--a0", "66", "--da", "33", "--dpsi", f"{model + 5:.4f}", "--n", "20",
+                  "--duration", "300", "--scheduler", "synchronous", "-o", tmp_path / "w.parquet")
+    assert res.returncode == 0, res.stderr
+    worst = [ln for ln in res.stdout.splitlines() if ln.startswith("worst:")]
+    assert worst and all("(+5.0° from the model's Δψ)" in ln and "started" in ln for ln in worst), res.stdout

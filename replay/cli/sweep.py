@@ -199,10 +199,13 @@ def summary_lines(summ, o, lc, spec, n, wall, out) -> list[str]:
         lines.append(f"time to {radius:g} m, of the {summ['time_to_radius_n']:,} of {n:,} that got there: "
                      f"5 % {q['0.05']:.0f} s, median {q['0.5']:.0f} s, 95 % {q['0.95']:.0f} s")
     lines.append(f"final orbit radius: median {fq['0.5']:.1f} m, 95 % {fq['0.95']:.1f} m")
+    model_dpsi = math.degrees(lc.delta_psi)
     for w in summ["worst"][:3]:
+        loaded = math.degrees(spec.dpsi) + w["dpsi_error_deg"]  # what that run's controller held
+        off = (loaded - model_dpsi + 180.0) % 360.0 - 180.0
         lines.append(f"worst: block {w['block']} scenario {w['scenario']}: current {100 * w['current_speed']:.1f} cm/s "
-                     f"toward {w['current_dir_deg']:.0f}°, Δψ̂ error {w['dpsi_error_deg']:+.1f}°, "
-                     f"{w['distance_at_end_m']:.0f} m away at the end")
+                     f"toward {w['current_dir_deg']:.0f}°, Δψ̂ {loaded:.1f}° ({off:+.1f}° from the model's Δψ), "
+                     f"started {w['start_distance']:.0f} m away, {w['distance_at_end_m']:.0f} m away at the end")
     return lines + [f"wrote {out}" + (f" and {o['plot']}" if o["plot"] else "")]
 
 
