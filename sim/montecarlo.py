@@ -32,6 +32,7 @@ class SweepSpec:
     dpsi_error_sd: float = 0.0  # Δψ̂ loaded onboard = dpsi + N(0, sd)
     start_distance: tuple[float, float] = (100.0, 100.0)
     start_heading: tuple[float, float] = (0.0, 2 * math.pi)
+    start_bearing: tuple[float, float] = (0.0, 2 * math.pi)  # where it starts, seen from the target (from North)
     duration: float = 2000.0
     radius: float = 10.0
     deadline: float | None = None  # success: within radius by then (default: the duration)
@@ -65,7 +66,7 @@ def run_block(spec: SweepSpec, seed: int, index: int, n: int) -> pd.DataFrame:
     c_speed, c_dir = u(spec.current_speed), u(spec.current_dir)
     dpsi_err = rng.normal(0.0, spec.dpsi_error_sd, n) if spec.dpsi_error_sd > 0 else np.zeros(n)
     dist, heading = u(spec.start_distance), u(spec.start_heading)
-    bearing = rng.uniform(0.0, 2 * math.pi, n)  # where the vehicle starts, seen from the target
+    bearing = u(spec.start_bearing)  # where the vehicle starts, seen from the target (the default: the same draws)
     params = _draw_params(spec, rng, n)
     x0, y0 = dist * np.cos(bearing), dist * np.sin(bearing)
     scen = [Scenario(params[i], HomingLaw(spec.a0, spec.da, spec.dpsi + float(dpsi_err[i]), (0.0, 0.0)),

@@ -79,3 +79,18 @@ def test_the_worst_cases_give_the_onboard_error_against_the_model(tmp_path):
     assert res.returncode == 0, res.stderr
     worst = [ln for ln in res.stdout.splitlines() if ln.startswith("worst:")]
     assert worst and all("(+5.0° from the model's Δψ)" in ln and "started" in ln for ln in worst), res.stdout
+
+
+def test_a_start_bearing_places_every_run_where_the_incident_began(tmp_path):
+    """--start-bearing 135 --start-distance 50: every run starts 50 m South-East of the target
+    (N -35.4, E 35.4), as an incident did; the default still draws the bearing as before."""
+    out = tmp_path / "b.parquet"
+    res = run_cli("sweep", "--vehicle", "medusa", "--start-bearing", "135", "--start-distance", "50", "--n", "10",
+                  "--duration", "200", "--scheduler", "synchronous", "-o", out)
+    assert res.returncode == 0, res.stderr
+    t = pd.read_parquet(out)
+    assert np.allclose(t.start_bearing_deg, 135.0) and np.allclose(t.start_distance, 50.0)
+    free = tmp_path / "f.parquet"
+    assert run_cli("sweep", "--vehicle", "medusa", "--n", "10", "--duration", "200", "--scheduler", "synchronous",
+                   "-o", free).returncode == 0
+    assert pd.read_parquet(free).start_bearing_deg.nunique() == 10

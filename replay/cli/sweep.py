@@ -52,6 +52,9 @@ def _options(f):
                help="Start distance from the target [m]."),
         option("--start-heading", default="0:360", show_default=True, metavar="LO:HI", section=SCENARIOS,
                help="Start heading [deg]."),
+        option("--start-bearing", default="0:360", show_default=True, metavar="LO:HI", section=SCENARIOS,
+               help="Where the vehicle starts, seen from the target [deg from North, clockwise]: one value "
+                    "reproduces an incident's geometry."),
         option("--n", "n_scenarios", type=Num(1, 1e8, integer=True), default=10000, show_default=True,
                section=SCENARIOS, help="Scenarios."),
         option("--duration", type=Num(1, 1e6, unit="s"), default=2000.0, show_default=True, section=SCENARIOS,
@@ -145,6 +148,7 @@ def make_spec(o, params, rate, spec_name):
                      dpsi_error_sd=math.radians(o["dpsi_error_sd"]),
                      start_distance=value_range(o["start_distance"], "--start-distance"),
                      start_heading=value_range(o["start_heading"], "--start-heading", deg),
+                     start_bearing=value_range(o["start_bearing"], "--start-bearing", deg),
                      duration=float(o["duration"]), radius=float(o["radius"]), deadline=o["deadline"],
                      controller_rate=rate, log_cov=log_cov, param_sd=float(o["param_sd"] or 0.0))
     return spec, lc
