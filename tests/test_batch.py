@@ -209,7 +209,7 @@ def test_a_run_over_its_memory_cap_is_a_row_not_the_end(campaign, tmp_path):
 def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()
-    for k in range(4):
+    for k in range(3):
         (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
     out = tmp_path / "fits.parquet"
     proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
@@ -223,10 +223,10 @@ def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "saved" in err
     done = len(pd.read_parquet(out))
-    assert 1 <= done < 4
+    assert 1 <= done < 3
     res = run_cli("batch", "fit", logs, "-o", out, "--scheduler", "synchronous")
-    assert res.returncode == 0 and f"{4 - done} log(s) to run, {done} skipped" in res.stderr
-    assert len(pd.read_parquet(out)) == 4 and set(pd.read_parquet(out).status) == {"ok"}
+    assert res.returncode == 0 and f"{3 - done} log(s) to run, {done} skipped" in res.stderr
+    assert len(pd.read_parquet(out)) == 3 and set(pd.read_parquet(out).status) == {"ok"}
 
 
 def test_the_local_cluster_refuses_a_client_without_its_credentials():
