@@ -253,11 +253,12 @@ def jsonable(o):
     return str(o)
 
 
-def upload_size(unit: list[Path]) -> int:
-    """The bytes `--upload` sends for a log (every file of it), from the sizes alone."""
+def upload_files(unit: list[Path]) -> tuple[list[Path], int]:
+    """The files `--upload` sends for a log, and their bytes from the sizes alone."""
     from .report import log_files
 
-    return sum(f.stat().st_size for f in log_files(unit))
+    members = log_files(unit)
+    return members, sum(f.stat().st_size for f in members)
 
 
 def options_key(command: str, args: list[str]) -> str:
@@ -298,14 +299,13 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
     progress(f"{len(todo)} log(s) to run, {skipped} skipped (already in the summary with these options)")
     t0 = time.perf_counter()
 
-    def payload(unit):
+    def payload(unit, found=None):
+        """The log's files' bytes for its task (None without --upload); `found`: its
+        upload_files(unit) when the caller has them already."""
         if not upload:
             return None
         files = {}
-        from .report import log_files
-
-        members = log_files(unit)
-        size = upload_size(unit)
+        members, size = found or upload_files(unit)
         if size > upload_max:  # from the sizes, before a byte is read
             raise ValueError(f"{unit_label(unit)}: {size / 2**20:.0f} MiB, larger than the --upload limit of "
                              f"{upload_max / 2**20:.0f} MiB")
@@ -314,10 +314,10 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
             files[rel] = f.read_bytes()
         return files
 
-    payload.window = 2 * upload_max if upload else 0  # bytes of uploads in flight at most (always one log)
+    window = 2 * upload_max if upload else 0  # bytes of uploads in flight at most (always one log)
     try:
         return _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save,
-                    progress, payload, row_of, t0)
+                    progress, payload, row_of, t0, window)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the rows so far are saved, a rerun resumes from them
         save(rows)
         progress(f"interrupted: {len(rows) - len(old_rows)} new row(s) saved; run the same command again to resume")
@@ -325,7 +325,7 @@ def run_batch(command: str, units: list[list[Path]], args: list[str], *, schedul
 
 
 def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir, report_dir, rows, save, progress,
-         payload, row_of, t0):
+         payload, row_of, t0, window):
     key = options_key(command, args)
     last_save = time.monotonic()
     if scheduler == "synchronous":
@@ -348,7 +348,7 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
         link = client.dashboard_link
         n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         progress(f"Dask: {n_workers} worker(s) at {client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
-        feed = _Feeder(client, todo, payload, lambda unit, sha, i, data: client.submit(
+        feed = _Feeder(todo, payload, window, lambda unit, sha, i, data: client.submit(
             run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir, report_dir,
             # the index too: two identical logs are two runs (one key made Dask keep one)
             key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1), max(1, n_workers))
@@ -383,12 +383,11 @@ class _Feeder:
     logs' bytes stream to the cluster instead of being held all at once (ten 200 MB logs
     held 3.5 GB)."""
 
-    def __init__(self, client, todo, payload, submit, n_workers: int):
+    def __init__(self, todo, payload, window: int, submit, n_workers: int):
         from distributed import as_completed
 
         self.queue = deque(enumerate(todo))
-        self.payload, self.submit, self.n_workers = payload, submit, n_workers
-        self.window = payload.window
+        self.payload, self.window, self.submit, self.n_workers = payload, window, submit, n_workers
         self.futures: dict = {}
         self.done = as_completed()
         self.bytes = self.uploads = self.refused = 0
@@ -400,15 +399,18 @@ class _Feeder:
     def more(self, rows, row_of) -> None:
         while self.queue:
             i, (unit, sha) = self.queue[0]
-            try:
-                size = upload_size(unit) if self.window else 0
-            except OSError:  # gone or unreadable: payload() makes its row
-                size = 0
+            found = None
+            if self.window:
+                try:
+                    found = upload_files(unit)
+                except OSError:  # gone or unreadable: payload() makes its row
+                    pass
+            size = found[1] if found else 0
             if self._waits(size):
                 return
             self.queue.popleft()
             try:
-                data = self.payload(unit)
+                data = self.payload(unit, found)
             except (ValueError, OSError) as exc:
                 rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
                                                "wall_s": 0.0}))
@@ -416,7 +418,7 @@ class _Feeder:
                 continue
             fut = self.submit(unit, sha, i, data)
             del data
-            self.futures[fut] = (unit, sha, size if self.window else 0)
+            self.futures[fut] = (unit, sha, size)
             self.bytes += self.futures[fut][2]
             self.uploads += bool(self.window)
             self.done.add(fut)

@@ -406,6 +406,11 @@ def vehicle_from_topics(topics: list[TopicInfo]) -> str | None:
     return max(set(names), key=names.count) if names else None
 
 
+def decoded_label(how: dict[str, int]) -> str | None:
+    """How a topic's messages were decoded, for `info`: the path, or each path with its count."""
+    return " + ".join(f"{k} {v:,}" if len(how) > 1 else k for k, v in sorted(how.items())) or None
+
+
 def read_mcap(path: Path, overrides: Overrides) -> "object":
     log_ = McapLog(path)
     try:
@@ -418,8 +423,7 @@ def read_mcap(path: Path, overrides: Overrides) -> "object":
         for t in topics:
             if t.name in wanted:
                 t.read = log_.read_counts.get(t.name, 0)
-                how = log_.how.get(t.name) or {}
-                t.decoded = " + ".join(f"{k} {v:,}" if len(how) > 1 else k for k, v in sorted(how.items())) or None
+                t.decoded = decoded_label(log_.how.get(t.name) or {})
         metadata = {}
         if "auv_replay" in log_.scan.metadata:
             raw = log_.scan.metadata["auv_replay"]

@@ -175,11 +175,10 @@ class Db3Rows:
 MAX_METADATA_BYTES = 4 << 20  # a bag of thousands of topics and files has a few hundred KiB
 
 
-def _compression(meta: Path) -> tuple[str, str, str] | None:
-    """(format, mode, storage) from metadata.yaml when the bag is compressed, else None."""
+def _compression(text: str) -> tuple[str, str, str] | None:
+    """(format, mode, storage) from metadata.yaml's text when the bag is compressed, else None."""
     import re
 
-    text = meta.read_text(errors="replace")
     fmt_ = re.search(r"^\s*compression_format:\s*['\"]?(\w*)", text, re.M)
     mode = re.search(r"^\s*compression_mode:\s*['\"]?(\w*)", text, re.M)
     storage = re.search(r"^\s*storage_identifier:\s*['\"]?(\w*)", text, re.M)
@@ -214,13 +213,11 @@ def _inflate_files(folder: Path, fmt_: str, label: str, suffix: str = ".db3"):
     return tmp
 
 
-def _open_reader(folder: Path, label: str, rec: Recovery):
+def _open_reader(folder: Path, label: str, rec: Recovery, comp):
     """(the reader, a temporary folder to remove after it or None): rosbags' Reader, or
     sqlite row by row (no metadata, damaged, or compressed storage)."""
     from rosbags.rosbag2 import Reader
 
-    meta = folder / "metadata.yaml"
-    comp = _compression(meta) if meta.is_file() else None
     if comp is not None and comp[2] == "sqlite3":
         # rosbags inflates compressed bags unbounded (a 98 KB message to 6.1 GB, a 1.4 MB
         # .db3.zstd to 3.2 GB of temp file): the storage is read by sqlite and inflated by
@@ -291,15 +288,13 @@ def _streams(msgs, times, types, topics, plan) -> dict:
     return streams
 
 
-def _is_mcap_storage(folder: Path) -> bool:
-    meta = folder / "metadata.yaml"
-    comp = _compression(meta) if meta.is_file() else None
+def _is_mcap_storage(folder: Path, meta_text: str | None, comp) -> bool:
     if comp is not None:
         return comp[2] == "mcap"
-    if meta.is_file():
+    if meta_text is not None:
         import re
 
-        storage = re.search(r"^\s*storage_identifier:\s*['\"]?(\w*)", meta.read_text(errors="replace"), re.M)
+        storage = re.search(r"^\s*storage_identifier:\s*['\"]?(\w*)", meta_text, re.M)
         if storage and storage.group(1):
             return storage.group(1).lower() == "mcap"
     return not any(folder.glob("*.db3")) and any(folder.glob("*.mcap"))
@@ -332,15 +327,14 @@ def _merge_recovery(rec: Recovery, name: str, part: Recovery) -> None:
     rec.details.extend(f"{name}: {d}" for d in part.details)
 
 
-def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Recovery):
+def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Recovery, comp):
     """A bag stored as MCAP, read by the project's own MCAP reader, file by file: its chunks
     inflated within the bounds every MCAP gets (rosbags' reader inflates without bound: a
     101 KB storage file took 6.1 GB), compressed files inflated bounded into a temporary
     folder, compressed messages inflated bounded one by one."""
-    from .mcaplog import McapLog, _time_ordered, concat_streams
+    from .mcaplog import McapLog, _time_ordered, concat_streams, decoded_label
 
     meta = folder / "metadata.yaml"
-    comp = _compression(meta) if meta.is_file() else None
     tmpdir, codec = None, None
     if comp is not None:
         rec.details.append(f"{comp[0]} compression per {comp[1]}: inflated within the same bounds as every other log")
@@ -368,8 +362,9 @@ def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Reco
             for topic, st in streams.items():
                 pieces.setdefault(topic, []).append(st)
             for topic, kinds in log_.how.items():
+                merged = how.setdefault(topic, {})
                 for k, v in kinds.items():
-                    how.setdefault(topic, {})[k] = how.get(topic, {}).get(k, 0) + v
+                    merged[k] = merged.get(k, 0) + v
             _merge_recovery(rec, f.name, log_.scan.recovery)
             for t in topics:
                 if t.name in wanted:
@@ -380,8 +375,7 @@ def _read_mcap_storage(folder: Path, overrides: Overrides, label: str, rec: Reco
         if tmpdir is not None:
             tmpdir.cleanup()
     for t in topics:
-        kinds = how.get(t.name) or {}
-        t.decoded = " + ".join(f"{k} {v:,}" if len(kinds) > 1 else k for k, v in sorted(kinds.items())) or None
+        t.decoded = decoded_label(how.get(t.name) or {})
     streams = {t: _time_ordered(concat_streams(p)) for t, p in pieces.items()}
     paths = ([meta] if meta.is_file() else []) + sorted(p for p in folder.iterdir() if p.is_file() and (
         p.suffix == ".mcap" or p.name.endswith(".mcap.zstd")))
@@ -400,9 +394,11 @@ def read_rosbag2(folder: Path, overrides: Overrides):
     if meta.is_file() and meta.stat().st_size > MAX_METADATA_BYTES:  # before a byte of it is read
         raise BadInputError(f"{meta}: {meta.stat().st_size / 2**20:.0f} MiB, more than a rosbag2 metadata.yaml holds "
                             f"({MAX_METADATA_BYTES >> 20} MiB at most); not read")
-    if _is_mcap_storage(folder):
-        return _read_mcap_storage(folder, overrides, label, rec)
-    reader, tmpdir = _open_reader(folder, label, rec)
+    meta_text = meta.read_text(errors="replace") if meta.is_file() else None  # read once, for both storages
+    comp = _compression(meta_text) if meta_text is not None else None
+    if _is_mcap_storage(folder, meta_text, comp):
+        return _read_mcap_storage(folder, overrides, label, rec, comp)
+    reader, tmpdir = _open_reader(folder, label, rec, comp)
     try:
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
