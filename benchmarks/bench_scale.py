@@ -4,8 +4,8 @@
 
 1. batch calibrate of --logs logs: a LocalCluster of 2 workers against a plain sequential
    loop of the same tasks (--scheduler synchronous: each log's command in a child process,
-   one after another), and against the pure functions in one process (the per-task overhead
-   is the difference: a child's start and imports).
+   one after another), and against the same command run in this process log after log (the
+   per-log cost of the isolation is the difference: a child's fork, start and exit).
 2. sweep of --n scenarios x --duration s with the 10 Hz controller: simulated seconds per
    wall second on 2 Dask workers against sim.montecarlo.run_block in this process (numba on
    both cores), and the peak memory of each worker.
@@ -45,19 +45,39 @@ def main() -> None:
             bench_sweep(a)
 
 
+def _in_process(files) -> float:
+    """The command each child runs (`calibrate LOG --json -q`), in this process, log by log:
+    the same work without the isolation."""
+    import contextlib
+    import io
+
+    from replay.cli.app import main as cli_main
+
+    t0 = time.perf_counter()
+    for f in files:
+        with contextlib.redirect_stdout(io.StringIO()):
+            try:
+                cli_main(["calibrate", "--json", "-q", str(f)])
+            except SystemExit as exc:
+                assert exc.code in (0, None), exc.code
+    return time.perf_counter() - t0
+
+
 def bench_batch(a, d: Path) -> None:
     logs = d / "logs"
     logs.mkdir()
     data = (ROOT / "sample_logs" / "trial.csv").read_bytes()
-    for k in range(a.logs):  # each its own bytes (a trailing blank line per k)
-        (logs / f"trial_{k:03d}.csv").write_bytes(data + b"\n" * k)
+    for k in range(a.logs):  # the same trial under many names: each is a run of its own
+        (logs / f"trial_{k:04d}.csv").write_bytes(data)
+    files = sorted(logs.iterdir())
     from estimators.calibrate import calibrate
     from replay.logs import read_log
 
     t0 = time.perf_counter()
-    for f in sorted(logs.iterdir()):
+    for f in files:
         calibrate(read_log(f))
-    t_pure = time.perf_counter() - t0
+    t_functions = time.perf_counter() - t0
+    t_pure = _in_process(files)
     import os
 
     t_interp = None
@@ -67,13 +87,17 @@ def bench_batch(a, d: Path) -> None:
         del os.environ["AUV_REPLAY_BATCH_SUBPROCESS"]
     t_seq = cli("batch", "calibrate", logs, "-o", d / "seq.parquet", "--scheduler", "synchronous")
     t_dask = cli("batch", "calibrate", logs, "-o", d / "dask.parquet", "--workers", "2")
-    print(f"batch calibrate of {a.logs} logs: Dask 2 workers {t_dask:.1f} s, sequential loop {t_seq:.1f} s: "
-          f"{t_seq / t_dask:.2f}x (goal >= 1.7x); the pure functions in one process {t_pure:.1f} s, so each task "
-          f"costs {(t_seq - t_pure) / a.logs * 1e3:.0f} ms of isolation (a child forked from the forkserver; goal "
-          f"<= 50 ms); 2 workers reach {t_pure / t_dask:.0%} of the pure functions' throughput (goal >= 50 %)")
+    n = a.logs
+    print(f"batch calibrate of {n} logs: Dask 2 workers {t_dask:.1f} s, sequential loop {t_seq:.1f} s: "
+          f"{t_seq / t_dask:.2f}x (goal >= 1.7x)")
+    print(f"  the command in this process, log after log: {t_pure:.1f} s ({t_pure / n * 1e3:.0f} ms a log; read_log + "
+          f"calibrate alone {t_functions / n * 1e3:.0f} ms); so each log's isolation costs "
+          f"{(t_seq - t_pure) / n * 1e3:.0f} ms (a child forked from the forkserver ahead of its log, the batch's "
+          f"start included; goal <= 50 ms)")
+    print(f"  2 workers reach {t_pure / t_dask:.0%} of the in-process command's throughput (goal >= 50 %)")
     if t_interp is not None:
         print(f"  a new interpreter per log instead (AUV_REPLAY_BATCH_SUBPROCESS=1): {t_interp:.1f} s, "
-              f"{(t_interp - t_pure) / a.logs * 1e3:.0f} ms a task; the forkserver is {t_interp / t_seq:.2f}x faster")
+              f"{(t_interp - t_pure) / n * 1e3:.0f} ms a log; the forkserver is {t_interp / t_seq:.2f}x faster")
     shutil.rmtree(logs)
 
 

@@ -1,7 +1,8 @@
 """Batch runs over many logs on Dask: `auv-replay batch {calibrate|fit|replay} LOG_OR_FOLDER...`.
 
-Each log is one Dask task. The task runs the command itself, `auv-replay CMD LOG --json`, in
-a child process of the worker, with `--timeout` and `--memory-limit`. So a hostile or broken
+Each log is run by a Dask task (small logs share one, `_groups`). The task runs the command
+itself, `auv-replay CMD LOG --json`, in a child process of the worker for each log, with
+`--timeout` and `--memory-limit`. So a hostile or broken
 log costs one child, never the worker: a timeout or a memory cap kills only that child. The
 child also reports the log's provenance (format, UTC start, duration, vehicle, recovery)
 from the same ingest. Dask schedules the tasks, retries those whose worker died, and holds
@@ -348,24 +349,31 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
         link = client.dashboard_link
         n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         progress(f"Dask: {n_workers} worker(s) at {client.scheduler.address}" + (f"; dashboard {link}" if link else ""))
-        feed = _Feeder(todo, payload, window, lambda unit, sha, i, data: client.submit(
-            run_task, command, [str(p) for p in unit], args, timeout, memory_limit, data, rrd_dir, report_dir,
-            # the index too: two identical logs are two runs (one key made Dask keep one)
-            key=f"auv-replay-{command}-{sha[:12]}-{key}-{i}", pure=False, retries=1), max(1, n_workers))
+        # grouped only for calibrate: a fit or a replay takes seconds, beside which a task's
+        # scheduling is nothing; one a task balances them better
+        feed = _Feeder(_groups(todo, max(1, n_workers), bool(window) or command != "calibrate"), payload, window,
+                       lambda group, data: client.submit(
+                           run_tasks, command, [[str(p) for p in unit] for _, unit, _ in group], args, timeout,
+                           memory_limit, data, rrd_dir, report_dir,
+                           # the index too: two identical logs are two runs (one key made Dask keep one)
+                           key=f"auv-replay-{command}-{group[0][2][:12]}-{key}-{group[0][0]}", pure=False,
+                           retries=1), max(1, n_workers))
         feed.more(rows, row_of)
         n_done = 0
         for fut in feed.done:
-            unit, sha = feed.finished(fut)
+            group = feed.finished(fut)
             feed.more(rows, row_of)
             try:
-                res = fut.result()
+                results = fut.result()
             except (FutureCancelledError, Exception) as exc:  # the worker died twice (KilledWorker), or was lost
-                res = {"status": "worker died", "exit_code": 1, "wall_s": math.nan,
-                       "message": f"{type(exc).__name__}: the worker running it died (retried once): {exc}"[:500]}
-            rows.append(row_of(unit, sha, res))
-            fut.release()  # its result is in the row: the scheduler may forget the task and its upload
-            n_done += 1
-            _report(progress, n_done, len(todo) - feed.refused, rows, t0, len(feed.futures))
+                results = [{"status": "worker died", "exit_code": 1, "wall_s": math.nan,
+                            "message": f"{type(exc).__name__}: the worker running it died (retried once): {exc}"[:500]}
+                           for _ in group]
+            for (_, unit, sha), res in zip(group, results):
+                rows.append(row_of(unit, sha, res))
+            fut.release()  # its results are in the rows: the scheduler may forget the task and its upload
+            n_done += len(group)
+            _report(progress, n_done, len(todo) - feed.refused, rows, t0, sum(map(len, feed.futures.values())))
             if time.monotonic() - last_save > 5:
                 save(rows)
                 last_save = time.monotonic()
@@ -377,18 +385,54 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
             cluster.close()
 
 
+SMALL_LOG = 4 * 2**20  # bytes: a log this small takes about as long to schedule as to run
+MAX_GROUP = 16
+
+
+def _groups(todo, n_workers: int, one_each: bool) -> list[list[tuple]]:
+    """The tasks: [(index, unit, sha), ...] each. Consecutive small logs go in one task, up to
+    16, while every worker still gets at least 8 tasks (the last ones balance the end): the
+    scheduler's round trip and the result's way back cost about 25 ms of CPU a task, as much
+    as a small log's calibrate. Each log still runs in a child of its own. `one_each`: one log
+    a task (--upload, whose window counts logs; fit and replay, seconds a log)."""
+    per = 1 if one_each else max(1, min(MAX_GROUP, len(todo) // (8 * n_workers)))
+    groups: list[list[tuple]] = []
+    for i, (unit, sha) in enumerate(todo):
+        small = per > 1 and _unit_bytes(unit) <= SMALL_LOG
+        if small and groups and groups[-1][-1][3] and len(groups[-1]) < per:
+            groups[-1].append((i, unit, sha, small))
+        else:
+            groups.append([(i, unit, sha, small)])
+    return [[(i, unit, sha) for i, unit, sha, _ in g] for g in groups]
+
+
+def _unit_bytes(unit) -> int:
+    try:
+        return sum(f.stat().st_size if f.is_file() else SMALL_LOG + 1 for f in map(Path, unit))
+    except OSError:
+        return SMALL_LOG + 1  # its own task: its child says what is wrong
+
+
+def run_tasks(command: str, units: list[list[str]], args: list[str], timeout: float, memory_limit: int,
+              upload: dict[str, bytes] | None = None, rrd_dir: str | None = None,
+              report_dir: str | None = None) -> list[dict]:
+    """Several logs in one Dask task, one after another, each in a child of its own (run_task)."""
+    return [run_task(command, unit, args, timeout, memory_limit, upload, rrd_dir, report_dir) for unit in units]
+
+
 class _Feeder:
     """The batch's tasks submitted in order; with --upload only while the uploads not yet
     finished stay within the window (twice --upload-limit, and two logs a worker), so the
     logs' bytes stream to the cluster instead of being held all at once (ten 200 MB logs
     held 3.5 GB)."""
 
-    def __init__(self, todo, payload, window: int, submit, n_workers: int):
+    def __init__(self, groups, payload, window: int, submit, n_workers: int):
         from distributed import as_completed
 
-        self.queue = deque(enumerate(todo))
+        self.queue = deque(groups)
         self.payload, self.window, self.submit, self.n_workers = payload, window, submit, n_workers
         self.futures: dict = {}
+        self.sizes: dict = {}
         self.done = as_completed()
         self.bytes = self.uploads = self.refused = 0
 
@@ -398,36 +442,37 @@ class _Feeder:
 
     def more(self, rows, row_of) -> None:
         while self.queue:
-            i, (unit, sha) = self.queue[0]
+            group = self.queue[0]
             found = None
-            if self.window:
+            if self.window:  # one log a task
                 try:
-                    found = upload_files(unit)
+                    found = upload_files(group[0][1])
                 except OSError:  # gone or unreadable: payload() makes its row
                     pass
             size = found[1] if found else 0
             if self._waits(size):
                 return
             self.queue.popleft()
-            try:
-                data = self.payload(unit, found)
-            except (ValueError, OSError) as exc:
-                rows.append(row_of(unit, sha, {"status": "bad input", "exit_code": 2, "message": str(exc),
-                                               "wall_s": 0.0}))
-                self.refused += 1
-                continue
-            fut = self.submit(unit, sha, i, data)
+            data = None
+            if self.window:
+                try:
+                    data = self.payload(group[0][1], found)
+                except (ValueError, OSError) as exc:
+                    rows.append(row_of(group[0][1], group[0][2], {"status": "bad input", "exit_code": 2,
+                                                                  "message": str(exc), "wall_s": 0.0}))
+                    self.refused += 1
+                    continue
+            fut = self.submit(group, data)
             del data
-            self.futures[fut] = (unit, sha, size)
-            self.bytes += self.futures[fut][2]
+            self.futures[fut], self.sizes[fut] = group, size
+            self.bytes += size
             self.uploads += bool(self.window)
             self.done.add(fut)
 
     def finished(self, fut):
-        unit, sha, size = self.futures.pop(fut)
-        self.bytes -= size
+        self.bytes -= self.sizes.pop(fut)
         self.uploads -= bool(self.window)
-        return unit, sha
+        return self.futures.pop(fut)
 
 
 def _report(progress, done: int, total: int, rows: list[dict], t0: float, running: int) -> None:

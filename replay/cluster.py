@@ -76,7 +76,7 @@ def client_for(scheduler: str | None, workers: int | None):
     # multiprocessing's. The nanny still ends its worker's children with it.
     import dask
 
-    with dask.config.set({"distributed.worker.daemon": False}):
+    with dask.config.set({"distributed.worker.daemon": False, "distributed.worker.profile.enabled": False}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                                host="127.0.0.1", memory_limit=0, silence_logs=50, env={"NUMBA_NUM_THREADS": "1"},
                                protocol="tls://", security=security)

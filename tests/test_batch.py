@@ -116,9 +116,10 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     addr = f"tcp://127.0.0.1:{port}"
     try:
-        for _ in range(2):
+        for _ in range(2):  # as the README starts them: not daemonic, so each log's child is forked
             procs.append(subprocess.Popen([str(DASK), "worker", addr, "--nthreads", "1", "--no-dashboard",
-                                           "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                           "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          env=dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")))
         from distributed import Client
 
         with Client(addr, timeout="30s") as client:
@@ -429,3 +430,111 @@ def test_uploaded_copies_are_removed_and_a_replay_upload_needs_a_recording_folde
     res = run_cli("batch", "replay", SAMPLES / "incident.mcap", "-o", tmp_path / "s.parquet", "--upload",
                   "--scheduler", "synchronous")
     assert res.returncode == 2 and "--rrd-dir" in res.stderr, res.stderr
+
+
+def _is_daemonic_usable(q):
+    from replay.isolation import forkserver_usable
+
+    q.put(forkserver_usable())
+
+
+def test_a_daemonic_worker_runs_each_log_in_a_new_interpreter_with_the_same_row(tmp_path, monkeypatch):
+    """A plain `dask worker` is a daemonic process, which may have no children of
+    multiprocessing's: there (and with AUV_REPLAY_BATCH_SUBPROCESS=1) each log runs in a new
+    interpreter, and its row is the forkserver's."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_is_daemonic_usable, args=(q,), daemon=True)
+    p.start()
+    assert q.get(timeout=60) is False
+    p.join(30)
+    from replay.isolation import forkserver_usable
+
+    assert forkserver_usable()  # this process is not daemonic
+    fork = run_cli("batch", "calibrate", SAMPLES / "trial.csv", "-o", tmp_path / "f.parquet", "--scheduler",
+                   "synchronous")
+    monkeypatch.setenv("AUV_REPLAY_BATCH_SUBPROCESS", "1")
+    new = run_cli("batch", "calibrate", SAMPLES / "trial.csv", "-o", tmp_path / "n.parquet", "--scheduler",
+                  "synchronous")
+    assert fork.returncode == new.returncode == 0, (fork.stderr, new.stderr)
+    a, b = pd.read_parquet(tmp_path / "f.parquet").iloc[0], pd.read_parquet(tmp_path / "n.parquet").iloc[0]
+    assert a.status == b.status == "ok"
+    for col in ("delta_psi_deg", "delta_psi_ci_deg_lo", "v_f", "log_format", "log_rows"):
+        assert a[col] == b[col], col
+
+
+def test_small_logs_share_a_task_and_large_ones_do_not(tmp_path):
+    """Up to 16 consecutive small logs a task while each worker keeps 8 tasks or more; a log
+    over 4 MiB, a missing one and every log of an --upload batch in a task of its own."""
+    from replay.batch import MAX_GROUP, _groups
+
+    small = [([SAMPLES / "trial.csv"], f"{k:064x}") for k in range(1000)]
+    g = _groups(small, 2, False)
+    assert max(map(len, g)) == MAX_GROUP == 16 and sum(map(len, g)) == 1000
+    assert [i for grp in g for i, _, _ in grp] == list(range(1000))  # in order, each once
+    g = _groups(small[:40], 2, False)  # 40 // (8 * 2) = 2 a task: 20 tasks for 2 workers
+    assert len(g) == 20 and set(map(len, g)) == {2}
+    assert set(map(len, _groups(small[:15], 2, False))) == {1}
+    assert set(map(len, _groups(small, 2, True))) == {1}  # --upload, fit, replay: one a task
+    big = tmp_path / "big.mcap"
+    with open(big, "wb") as f:
+        f.truncate(5 * 2**20)
+    mixed = small[:40] + [([big], "b" * 64)] + small[:2] + [([Path("/no/such.csv")], "c" * 64)]
+    g = _groups(mixed, 2, False)
+    alone = [grp for grp in g if grp[0][1][0].name in ("big.mcap", "such.csv")]
+    assert len(alone) == 2 and set(map(len, alone)) == {1} and sum(map(len, g)) == 44
+
+
+@pytest.mark.slow
+def test_a_grouped_batch_on_the_cluster_gives_each_log_its_own_row(tmp_path):
+    """34 logs on 2 workers: two logs a task (34 // 16). Every log still runs in a child of
+    its own: the files that are no log are rows of their own beside the trials."""
+    logs = tmp_path / "many"
+    logs.mkdir()
+    body = (SAMPLES / "trial.csv").read_bytes()
+    for k in range(30):
+        (logs / f"junk_{k:02d}.mcap").write_bytes(b"not a log %d" % k)
+    for k in range(4):
+        (logs / f"trial_{k}.csv").write_bytes(body + b"\n" * k)
+    out = tmp_path / "s.parquet"
+    res = run_cli("batch", "calibrate", logs, "-o", out, "--workers", "2")
+    assert res.returncode == 0, res.stderr
+    df = pd.read_parquet(out)
+    assert len(df) == 34 and df.path.nunique() == 34
+    trials = df[df.path.str.contains("trial_")]
+    assert set(trials.status) == {"ok"} and trials.delta_psi_deg.nunique() == 1
+    assert set(df[df.path.str.contains("junk_")].status) == {"bad input"}
+
+
+def test_a_spare_child_goes_with_its_parent(tmp_path):
+    """The child forked ahead for the next log waits for it; when the batch's process is
+    killed, the spare sees its pipe close and exits (no process left behind)."""
+    script = tmp_path / "spare.py"
+    script.write_text(
+        "import sys, time\n"
+        "from replay.isolation import _spares, run_child\n"
+        "if __name__ == '__main__':\n"
+        f"    code, out, err = run_child(['calibrate', '--', {str(SAMPLES / 'trial.csv')!r}], 120, 0)\n"
+        "    print(code, _spares.ready[0].pid, flush=True)\n"
+        "    time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        code, pid = proc.stdout.readline().split()
+        assert code == "0"
+        os.kill(int(pid), 0)  # the spare is alive, waiting
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+    status = Path(f"/proc/{pid}/status")
+    for _ in range(100):
+        try:
+            if "State:\tZ" in status.read_text():  # a zombie: gone, waiting for whoever reaps it
+                break
+        except OSError:
+            break
+        time.sleep(0.1)
+    else:
+        pytest.fail(f"the spare child {pid} outlived its parent")
