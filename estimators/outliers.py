@@ -49,9 +49,20 @@ def _running_median(t: np.ndarray, v: np.ndarray, half: float) -> np.ndarray:
         b = min(a + step, t.size)
         idx = lo[a:b, None] + offs[None, :]
         idx = np.where(idx < hi[a:b, None], idx, v.size)
-        with warnings.catch_warnings():  # a window of no finite value is NaN, as it should be
-            warnings.simplefilter("ignore", RuntimeWarning)
-            out[a:b] = np.nanmedian(padded[idx], axis=1)
+        win = padded[idx]
+        # rows by their window's length; those of finite values only (nearly all) by
+        # np.median, which partitions; the rest by nanmedian, whose masked sort took 1.8 s of a
+        # 16 h calibrate. The same values either way: the middle one, or the mean of the middle two
+        count = hi[a:b] - lo[a:b]
+        for c in np.unique(count):
+            rows = np.flatnonzero(count == c)
+            w = win[rows, :c]
+            full = np.isfinite(w).all(axis=1)
+            out[a + rows[full]] = np.median(w[full], axis=1)
+            if not full.all():
+                with warnings.catch_warnings():  # a window of no finite value is NaN, as it should be
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    out[a + rows[~full]] = np.nanmedian(w[~full], axis=1)
     return out
 
 

@@ -320,6 +320,9 @@ def controller_tick(times: np.ndarray) -> float | None:
     return None
 
 
+AXIS_BLOCK = 256  # switches a block in axis_from_ticks (8 MiB of float64 for its 4,001 points)
+
+
 def axis_from_ticks(psi_up: np.ndarray, rate_up: np.ndarray, psi_dn: np.ndarray, rate_dn: np.ndarray, tick: float,
                     noise: float) -> tuple[float, float]:
     """sigma and its standard error from a discrete controller's switches: it switches on its
@@ -345,8 +348,14 @@ def axis_from_ticks(psi_up: np.ndarray, rate_up: np.ndarray, psi_dn: np.ndarray,
     span = float(np.max(np.abs(w))) + 6.0 * noise + 6.0 * float(np.std(0.5 * (lo + hi)))
     grid = np.linspace(mid - span, mid + span, 4001)
     s = max(noise, 1e-4)
-    p = normal_cdf((hi[:, None] - grid[None, :]) / s) - normal_cdf((lo[:, None] - grid[None, :]) / s)
-    loglik = np.sum(np.log(np.maximum(p, 1e-300)), axis=0)
+    # a block of switches at a time (a 16 h trial's 8,000 switches held 1 GB at once); each
+    # block's rows are added to the sum so far in their order, the order numpy's sum over all
+    # rows at once takes, so the figures are the same to the bit
+    loglik = np.zeros(grid.size)
+    for a in range(0, h.size, AXIS_BLOCK):
+        p = (normal_cdf((hi[a:a + AXIS_BLOCK, None] - grid[None, :]) / s)
+             - normal_cdf((lo[a:a + AXIS_BLOCK, None] - grid[None, :]) / s))
+        loglik = np.sum(np.vstack([loglik[None, :], np.log(np.maximum(p, 1e-300))]), axis=0)
     post = np.exp(loglik - loglik.max())
     post /= post.sum()
     mean = float(np.sum(post * grid))
