@@ -217,3 +217,67 @@ def test_the_commands_start_without_scipy_stats_or_signal():
             "print(sorted(m for m in ('scipy.stats', 'scipy.signal') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_axis_likelihood_over_many_switches_is_the_one_sum_in_bounded_memory():
+    """axis_from_ticks adds the switches' log-likelihoods a block at a time: the same bits as
+    the whole matrix summed at once (the reference below), and a 16 h trial's 8,000 switches
+    no longer hold a gigabyte (8,000 x 4,001 points, several arrays of them)."""
+    import math
+    import tracemalloc
+
+    from estimators.smoothing import normal_cdf
+    from estimators.spiral import axis_from_ticks, circular_mean, wrap
+
+    rng = np.random.default_rng(5)
+    n, tick, noise = 700, 0.1, math.radians(0.8)
+    rate = rng.choice([-1.0, 1.0], n) * rng.uniform(0.2, 0.4, n)
+    h = 0.3 + rate * tick * rng.uniform(0, 1, n) + rng.normal(0, noise, n)
+    up, dn = n // 2, n - n // 2
+    sigma, sd = axis_from_ticks(h[:up], rate[:up], h[up:] + math.pi, rate[up:], tick, noise)
+    # the reference: the same likelihood with every switch in one matrix
+    hh, r = np.r_[h[:up], wrap(h[up:] + math.pi - math.pi)], rate
+    ref, _ = circular_mean(hh)
+    hh = ref + wrap(hh - ref)
+    w = r * tick
+    lo, hi = hh - np.maximum(w, 0.0), hh - np.minimum(w, 0.0)
+    mid = float(np.median(0.5 * (lo + hi)))
+    span = float(np.max(np.abs(w))) + 6.0 * noise + 6.0 * float(np.std(0.5 * (lo + hi)))
+    grid = np.linspace(mid - span, mid + span, 4001)
+    p = normal_cdf((hi[:, None] - grid[None, :]) / noise) - normal_cdf((lo[:, None] - grid[None, :]) / noise)
+    loglik = np.sum(np.log(np.maximum(p, 1e-300)), axis=0)
+    post = np.exp(loglik - loglik.max())
+    post /= post.sum()
+    mean = float(np.sum(post * grid))
+    assert sigma == float(wrap(mean))
+    assert sd == math.sqrt(max(float(np.sum(post * (grid - mean) ** 2)), 0.0))
+    assert abs(sigma - 0.3) < 5 * sd + 1e-3  # and it finds the axis the switches were drawn around
+    big = 8000
+    rate = rng.choice([-1.0, 1.0], big) * 0.3
+    h = 0.3 + rate * tick * rng.uniform(0, 1, big)
+    tracemalloc.start()
+    axis_from_ticks(h[:4000], rate[:4000], h[4000:] + math.pi, rate[4000:], tick, noise)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 64 * 2**20, peak / 2**20  # before: about 1 GB
+
+
+def test_the_running_median_is_each_windows_own_median():
+    """The multipath filter's running median against nanmedian row by row, with gaps, NaNs
+    and windows of every length."""
+    import warnings
+
+    from estimators.outliers import _running_median
+
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.05, 0.15, 3000))
+    v = rng.normal(size=t.size)
+    v[rng.random(t.size) < 0.05] = np.nan
+    v[1000:1100] = np.nan  # windows of no finite value
+    got = _running_median(t, v, 1.5)
+    ref = np.full(t.size, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for i in range(t.size):
+            ref[i] = np.nanmedian(v[(t >= t[i] - 1.5) & (t <= t[i] + 1.5)])
+    assert np.array_equal(got, ref, equal_nan=True) and np.isnan(got).any()
