@@ -108,8 +108,10 @@ def zeros_compressed(compression: str, n_bytes: int) -> bytes:
     if compression == "lz4":
         c = lz4.frame.LZ4FrameCompressor()
         return c.begin() + b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
-    c = bz2.BZ2Compressor(9)
-    return b"".join(c.compress(block) for _ in range(n_bytes >> 20)) + c.flush()
+    # bz2: whole streams of 32 MiB of zeros back to back, which bz2.decompress (as rosbags
+    # used it) reads as one: compressing 1 GiB as a single stream took 10 s of the suite
+    unit = min(n_bytes, 32 << 20)
+    return bz2.compress(bytes(unit), 9) * (n_bytes // unit)
 
 
 def official_mcap(path: Path, compression: str, profile: str = "") -> tuple[int, int]:

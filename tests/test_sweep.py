@@ -1,6 +1,7 @@
 """`auv-replay sweep`: the Monte Carlo of the homing on Dask, checked against the paper's
 Example 5 (a current along East, start (-20, 20), heading 0, MEDUSA at a0 = 66, Δa = 33 with
 its own Δψ): currents of 0.1-0.7 V_f reach the target's neighbourhood, V_c = V_f does not."""
+import functools
 import json
 
 import numpy as np
@@ -10,7 +11,14 @@ import pytest
 from sim import MEDUSA, limit_cycle
 from tests.conftest import run_cli
 
-V_F = limit_cycle(MEDUSA, 66, 33).v_f
+
+
+@functools.cache
+def v_f() -> float:
+    """MEDUSA's V_f at a0 = 66, Δa = 33, from its limit cycle: computed when a test needs it,
+    not at collection (where each of pytest's workers compiled the simulator at once)."""
+    return limit_cycle(MEDUSA, 66, 33).v_f
+
 EXAMPLE5 = ["--vehicle", "medusa", "--a0", "66", "--da", "33", "--current-dir", "90", "--start-distance", "28.28",
             "--start-heading", "0", "--duration", "3000", "--radius", "10"]
 
@@ -18,7 +26,7 @@ EXAMPLE5 = ["--vehicle", "medusa", "--a0", "66", "--da", "33", "--current-dir", 
 @pytest.mark.slow
 def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path):
     out = tmp_path / "sweep.parquet"
-    res = run_cli("sweep", *EXAMPLE5, "--current-speed", f"0:{1.3 * V_F}", "--n", "800", "--block", "200",
+    res = run_cli("sweep", *EXAMPLE5, "--current-speed", f"0:{1.3 * v_f()}", "--n", "800", "--block", "200",
                   "--workers", "2", "-o", out, "--json", "--plot", tmp_path / "map.png", "--map-y", "start_bearing_deg")
     assert res.returncode == 0, res.stderr
     assert "sweep: 4/4 blocks, 800 of 800 scenarios" in res.stderr  # the progress line, at least the last
@@ -27,7 +35,7 @@ def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path
     assert len(t) == 800 and summ["n"] == 800
     # the time quantiles are of the runs that got there, and say how many those are
     assert summ["time_to_radius_n"] == int(t.time_to_radius_s.notna().sum()) < 800
-    ratio = t.current_speed / V_F
+    ratio = t.current_speed / v_f()
     for lo, hi in ((0.05, 0.15), (0.35, 0.45), (0.65, 0.75)):  # 0.1, 0.4 and 0.7 V_f: home, every one
         assert t[(ratio > lo) & (ratio < hi)].success.all()
     assert t[(ratio > 0.98) & (ratio < 1.1)].success.mean() < 0.5  # V_c = V_f: not home
@@ -42,7 +50,7 @@ def test_the_sweep_reproduces_example_5_and_finds_the_boundary_near_v_f(tmp_path
 
 @pytest.mark.slow
 def test_the_same_seed_gives_the_same_table_on_any_number_of_workers(tmp_path):
-    args = [*EXAMPLE5, "--current-speed", f"0:{V_F}", "--dpsi-error-sd", "10", "--n", "300", "--block", "70",
+    args = [*EXAMPLE5, "--current-speed", f"0:{v_f()}", "--dpsi-error-sd", "10", "--n", "300", "--block", "70",
             "--seed", "7", "--param-sd", "0.05"]
     tables = []
     for i, engine in enumerate((["--scheduler", "synchronous"], ["--workers", "1"], ["--workers", "2"])):
