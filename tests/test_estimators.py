@@ -233,7 +233,7 @@ def test_the_axis_likelihood_over_many_switches_is_the_one_sum_in_bounded_memory
     n, tick, noise = 700, 0.1, math.radians(0.8)
     rate = rng.choice([-1.0, 1.0], n) * rng.uniform(0.2, 0.4, n)
     h = 0.3 + rate * tick * rng.uniform(0, 1, n) + rng.normal(0, noise, n)
-    up, dn = n // 2, n - n // 2
+    up = n // 2
     sigma, sd = axis_from_ticks(h[:up], rate[:up], h[up:] + math.pi, rate[up:], tick, noise)
     # the reference: the same likelihood with every switch in one matrix
     hh, r = np.r_[h[:up], wrap(h[up:] + math.pi - math.pi)], rate
