@@ -11,6 +11,21 @@ import pytest
 from sim import MEDUSA, HomingLaw, Mission, NominalLaw, simulate
 from sim.sensors import SensorConfig, sense
 
+def pytest_sessionstart(session):
+    """The project's own modules compiled to bytecode once, before pytest's workers start.
+    Where PYTHONDONTWRITEBYTECODE is set (this machine sets it) no process writes .pyc, so
+    every interpreter the suite starts (the CLI's, Dask's, a batch's children) compiled
+    replay, estimators and sim from source again; compileall writes them whatever the flag
+    says, and an interpreter still reads them. Up-to-date files are left as they are."""
+    import compileall
+
+    if hasattr(session.config, "workerinput"):
+        return  # a worker: the controller has done it
+    root = Path(__file__).resolve().parent.parent
+    for package in ("replay", "estimators", "sim"):
+        compileall.compile_dir(root / package, quiet=1)
+
+
 def pytest_collection_modifyitems(items):
     """The slow tests first, the longest (`slow(SECONDS)`) before the others (a stable sort
     keeps the rest in file order): with xdist's worksteal, a worker that runs out takes the
