@@ -355,17 +355,21 @@ import time, math
 from replay.logs.writer import MissionLogWriter
 w = MissionLogWriter({str(path)!r}, chunk_seconds=0.5)
 t0 = time.time()
+print("writing", flush=True)
 while True:
     t = time.time()
     w.odometry(int(t * 1e9), t - t0, 0.0, 0.1 * (t - t0), r=0.1)
     w.thrusters(int(t * 1e9), 50.0, 0.0)
     time.sleep(0.01)
 """
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    time.sleep(4.0)
-    proc.kill()
-    killed_at = time.time()
-    proc.wait()
+    # 3 s from the first message, not from the start: the writer's imports take 1-3 s, more
+    # under the suite's load (a fixed 4 s from the start once left 1.5 s of log)
+    with subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True) as proc:
+        assert proc.stdout.readline().strip() == "writing"
+        time.sleep(3.0)
+        proc.kill()
+        killed_at = time.time()
+        proc.wait()
     res = open_log(path)
     last = (res.table.attrs["start_utc_ns"] / 1e9) + res.table.t.iloc[-1]
     assert res.recovery.damaged
