@@ -373,7 +373,8 @@ def _run(command, todo, args, scheduler, workers, timeout, memory_limit, rrd_dir
                 rows.append(row_of(unit, sha, res))
             fut.release()  # its results are in the rows: the scheduler may forget the task and its upload
             n_done += len(group)
-            _report(progress, n_done, len(todo) - feed.refused, rows, t0, sum(map(len, feed.futures.values())))
+            running = sum(len(g) for g, _ in feed.futures.values())
+            _report(progress, n_done, len(todo) - feed.refused, rows, t0, running)
             if time.monotonic() - last_save > 5:
                 save(rows)
                 last_save = time.monotonic()
@@ -397,18 +398,20 @@ def _groups(todo, n_workers: int, one_each: bool) -> list[list[tuple]]:
     a task (--upload, whose window counts logs; fit and replay, seconds a log)."""
     per = 1 if one_each else max(1, min(MAX_GROUP, len(todo) // (8 * n_workers)))
     groups: list[list[tuple]] = []
+    joinable = False  # the last group is of small logs and has room
     for i, (unit, sha) in enumerate(todo):
         small = per > 1 and _unit_bytes(unit) <= SMALL_LOG
-        if small and groups and groups[-1][-1][3] and len(groups[-1]) < per:
-            groups[-1].append((i, unit, sha, small))
+        if small and joinable:
+            groups[-1].append((i, unit, sha))
         else:
-            groups.append([(i, unit, sha, small)])
-    return [[(i, unit, sha) for i, unit, sha, _ in g] for g in groups]
+            groups.append([(i, unit, sha)])
+        joinable = small and len(groups[-1]) < per
+    return groups
 
 
 def _unit_bytes(unit) -> int:
     try:
-        return sum(f.stat().st_size if f.is_file() else SMALL_LOG + 1 for f in map(Path, unit))
+        return upload_files([Path(f) for f in unit])[1]
     except OSError:
         return SMALL_LOG + 1  # its own task: its child says what is wrong
 
@@ -431,8 +434,7 @@ class _Feeder:
 
         self.queue = deque(groups)
         self.payload, self.window, self.submit, self.n_workers = payload, window, submit, n_workers
-        self.futures: dict = {}
-        self.sizes: dict = {}
+        self.futures: dict = {}  # future -> (its group, its upload's bytes)
         self.done = as_completed()
         self.bytes = self.uploads = self.refused = 0
 
@@ -464,15 +466,16 @@ class _Feeder:
                     continue
             fut = self.submit(group, data)
             del data
-            self.futures[fut], self.sizes[fut] = group, size
+            self.futures[fut] = group, size
             self.bytes += size
             self.uploads += bool(self.window)
             self.done.add(fut)
 
     def finished(self, fut):
-        self.bytes -= self.sizes.pop(fut)
+        group, size = self.futures.pop(fut)
+        self.bytes -= size
         self.uploads -= bool(self.window)
-        return self.futures.pop(fut)
+        return group
 
 
 def _report(progress, done: int, total: int, rows: list[dict], t0: float, running: int) -> None:

@@ -11,6 +11,7 @@ import pytest
 from sim import MEDUSA, HomingLaw, Mission, NominalLaw, simulate
 from sim.sensors import SensorConfig, sense
 
+
 def pytest_sessionstart(session):
     """The project's own modules compiled to bytecode once, before pytest's workers start.
     Where PYTHONDONTWRITEBYTECODE is set (this machine sets it) no process writes .pyc, so
