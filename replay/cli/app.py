@@ -11,7 +11,7 @@ import click
 from .. import __version__
 from ..errors import AuvReplayError
 from ..io_util import printable
-from . import batch, calibrate, fit, info, ingest, levels, replay_cmd, simulate, sweep
+from . import batch, calibrate, fit, info, ingest, levels, replay_cmd, simulate, sweep, view
 from .common import _state, set_verbosity
 
 
@@ -34,7 +34,7 @@ def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
     set_verbosity(ctx, verbose, quiet)
 
 
-for module in (info, ingest, simulate, calibrate, fit, replay_cmd, levels, sweep, batch):
+for module in (info, ingest, simulate, calibrate, fit, replay_cmd, view, levels, sweep, batch):
     module.register(cli)
 
 

@@ -205,7 +205,8 @@ def result_lines(res, rate, radius, rrd_path, report) -> list[str]:
         lines.append(f"{run.label}: time to radius {_fmt(run.metrics.time_to_radius_s)}, "
                      f"final radius {run.metrics.final_radius_m:.1f} m")
     lines += [f"why: {e}" for e in res.explanations] + [f"note: {w}" for w in res.warnings]
-    lines.append(f"wrote {rrd_path} (open it with: {rerun_command()} {rrd_path})")
+    lines.append(f"wrote {rrd_path} (open it paused at the fault: {rerun_command('auv-replay')} view {rrd_path}; "
+                 f"or with {rerun_command()} {rrd_path})")
     if report is not None:
         lines.append(f"wrote {report}")
     return lines
@@ -269,6 +270,7 @@ def _outputs(o, req, res, res_log, progress, rec_id) -> None:
         live = open_recording("auv-replay", None, False, req.live_url, res, name=name, recording_id=rec_id)
         render(res, live)
         close_recording(live)
+        viewer.open_at_fault(req.live_url)
     progress("done")
     if o["serve"]:
         viewer.serve(req.rrd_path, o["bind"], int(o["grpc_port"]), int(o["web_port"]))

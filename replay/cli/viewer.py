@@ -43,16 +43,16 @@ def rerun_binary() -> str | None:
     return str(binary) if binary.is_file() else rerun_exe()
 
 
-def rerun_command() -> str:
-    """How to start the viewer from this shell: `rerun` where the PATH finds ours, else the
-    path of the one installed beside this Python (relative when it is below the current
-    folder, as the README's .venv is)."""
+def rerun_command(program: str = "rerun") -> str:
+    """How to start `program` (one installed beside this Python: the viewer, or auv-replay
+    itself) from this shell: its bare name where the PATH finds ours, else its path (relative
+    when it is below the current folder, as the README's .venv is)."""
     import shutil
 
-    ours = Path(sys.executable).parent / "rerun"
-    found = shutil.which("rerun")
+    ours = Path(sys.executable).parent / program
+    found = shutil.which(program)
     if (found and Path(found).resolve() == ours.resolve()) or not ours.exists():
-        return "rerun"
+        return program
     try:
         rel = os.path.relpath(ours, Path.cwd())
     except ValueError:
@@ -110,16 +110,16 @@ def _last_line(errlog, proc) -> str:
     return lines[-1].strip() if lines else f"exit {proc.returncode}"
 
 
-def spawn_viewer() -> str:
+def spawn_viewer(who: str = "--spawn", elsewhere: str = "write the recording and open it elsewhere") -> str:
     """Start a native viewer listening on 127.0.0.1 only, and return its URL once it is up and
     has stayed up (it opened its window); else one line, before any work. The SDK's own spawn
     starts it on every interface and reports a failure only after the analysis."""
     exe = rerun_exe()
     if not exe:
-        raise BadInputError("--spawn: the `rerun` viewer is not installed beside auv-replay (pip install rerun-sdk)")
+        raise BadInputError(f"{who}: the `rerun` viewer is not installed beside auv-replay (pip install rerun-sdk)")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise BadInputError("--spawn: no display to open a viewer on (DISPLAY and WAYLAND_DISPLAY are unset); write "
-                            "the recording and open it where there is one, or use --serve for a browser")
+        raise BadInputError(f"{who}: no display to open a viewer on (DISPLAY and WAYLAND_DISPLAY are unset); "
+                            f"{elsewhere} where there is one, or use --serve for a browser")
     port = _free_port()
     with tempfile.TemporaryFile() as errlog:  # the viewer keeps its own copy of the descriptor
         proc = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port)], stdin=subprocess.DEVNULL,
@@ -127,8 +127,8 @@ def spawn_viewer() -> str:
         deadline, up_since = time.monotonic() + SPAWN_WAIT_S, None
         while True:
             if proc.poll() is not None:
-                raise BadInputError(f"--spawn: the viewer could not start ({_last_line(errlog, proc)}); write the "
-                                    "recording and open it elsewhere, or use --serve")
+                raise BadInputError(f"{who}: the viewer could not start ({_last_line(errlog, proc)}); "
+                                    f"{elsewhere}, or use --serve")
             if up_since is None:
                 with contextlib.suppress(OSError):
                     socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
@@ -138,9 +138,33 @@ def spawn_viewer() -> str:
                 return f"rerun+http://127.0.0.1:{port}/proxy"
             if time.monotonic() > deadline:
                 _stop(proc)
-                raise BadInputError(f"--spawn: the viewer did not listen on 127.0.0.1:{port} within "
+                raise BadInputError(f"{who}: the viewer did not listen on 127.0.0.1:{port} within "
                                     f"{SPAWN_WAIT_S:.0f} s")
             time.sleep(0.1)
+
+
+def open_at_fault(url: str, rrd: Path | None = None, at_s: float = 0.0) -> None:
+    """Drive the viewer at `url` (a --spawn'ed or --connect'ed one): open the recording file
+    `rrd` if given, then put its time cursor `at_s` seconds after the fault, paused. A blueprint
+    cannot say where the cursor opens (Rerun 0.47's TimePanel has no cursor and no play state),
+    so the viewer is told over its control connection (`rerun.Viewer`), as Rerun's docs advise;
+    without it the viewer plays from the first second of the log, and what a screenshot for a
+    ticket shows depends on when it is taken."""
+    import rerun as rr
+
+    from ..render import SINCE
+
+    try:
+        client = rr.Viewer.connect(url)
+        if rrd is not None:
+            client.open(str(Path(rrd).resolve()))
+        client.set_time(SINCE, duration=float(at_s), play_state="paused")
+    except (ConnectionError, RuntimeError, TimeoutError, OSError) as exc:
+        from .common import log
+
+        # the recording is written and shown; only the cursor could not be placed
+        log.warning("the viewer at %s did not take the time cursor (%s); it opens "
+                                                "where it chooses", url, exc)
 
 
 def _stop(proc) -> None:
