@@ -16,6 +16,7 @@ from estimators.smoothing import savgol
 
 from estimators.spiral import circular_mean, command_levels, solve_switch_delay, trend_before, wrap
 
+from . import palette
 from .errors import BadInputError, InsufficientDataError
 
 
@@ -215,8 +216,6 @@ def parse_what_if(text: str) -> dict:
 
 # Okabe-Ito colours of mid luminance: each readable on a white and on a black background
 # (the viewer's light and dark themes); one colour per run everywhere.
-LOGGED_COLOR = (0, 114, 178)
-PALETTE = [(230, 159, 0), (0, 158, 115), (204, 121, 167), (213, 94, 0), (148, 103, 189), (86, 180, 233)]
 
 
 @dataclass
@@ -362,10 +361,10 @@ def _resimulate(df, h: _Homing, m: _Model, dpsi_hat, target_ned, radius, control
         return Run(label, tr, met, sw, color)
 
     lv, post = h.levels, h.post
-    predicted = run("predicted", HomingLaw(lv.a0, lv.da, dpsi_hat, target_ned), m.current, PALETTE[0])
+    predicted = run("predicted", HomingLaw(lv.a0, lv.da, dpsi_hat, target_ned), m.current, palette.PREDICTED)
     cmd_t = h.t[post] - h.fault_at - m.delay
     open_loop = run("open loop", CommandLaw(cmd_t, np.nan_to_num(h.a_p[post]), np.nan_to_num(h.a_s[post])),
-                    m.current, PALETTE[1], rate=None)
+                    m.current, palette.OPEN_LOOP, rate=None)
     what_if_runs = []
     for k, spec in enumerate(specs):
         a0 = spec.get("a0", lv.a0)
@@ -377,7 +376,7 @@ def _resimulate(df, h: _Homing, m: _Model, dpsi_hat, target_ned, radius, control
         cur = tuple(spec["current"]) if "current" in spec else m.current
         label = spec.get("auto") and f"what if Δψ̂ = {spec['dpsi']:.1f}° ({spec['auto']})" or "what if " + ", ".join(
             f"{k}={v}" for k, v in spec.items())
-        what_if_runs.append(run(label, wl, cur, PALETTE[2 + k % (len(PALETTE) - 2)]))
+        what_if_runs.append(run(label, wl, cur, palette.what_if(k)))
         spec.pop("auto", None)
     return start, predicted, open_loop, what_if_runs
 
@@ -394,7 +393,7 @@ def _compare(df, h: _Homing, predicted, target_ned, radius, rmse_periods, period
             logged_tab[c] = df[c].to_numpy()[post]
     sw_log = logged_switches(lt, h.a_p[post])
     logged = Run("logged", logged_tab, run_metrics(lt, h.x[post], h.y[post], h.a_p[post], target_ned, radius, sw_log,
-                                                   smooth_dt=h.dt), sw_log, LOGGED_COLOR)
+                                                   smooth_dt=h.dt), sw_log, palette.LOGGED)
     px = np.interp(lt, predicted.table.t, predicted.table.x)
     py = np.interp(lt, predicted.table.t, predicted.table.y)
     err = np.hypot(px - h.x[post], py - h.y[post])

@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from . import palette
+
 SINCE = "since_fault"
 UTC = "utc"
 
@@ -26,11 +28,11 @@ def _indexes(rr, t_since: np.ndarray, start_utc_ns: int | None):
     return idx
 
 
-TARGET_COLOR = (220, 38, 127)
-FAULT_COLOR = (213, 94, 0)
-CURRENT_COLOR = (86, 180, 233)
-GRID_COLOR = (128, 128, 128, 70)
-FIX_COLOR = (128, 128, 128, 110)
+TARGET_COLOR = palette.TARGET
+FAULT_COLOR = palette.FAULT
+CURRENT_COLOR = palette.CURRENT
+GRID_COLOR = palette.GRID
+FIX_COLOR = palette.FIX
 SERIES_BEFORE_S = 10.0  # the time series open on this much before the fault ...
 SERIES_AFTER_S = 120.0  # ... to this much after it
 DRAW_ORDER = {"logged": 10.0, "open_loop": 15.0, "what_if": 20.0, "predicted": 30.0}  # predicted on top

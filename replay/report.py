@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import palette
 from .render import SMOOTH_S, compass_deg, moving_average, pre_fault
 
 FORMATS = (".html", ".htm", ".pdf")
@@ -122,7 +123,7 @@ def _current_arrow(ax, n, e, se=None):
     if sp <= 0:
         return
     ax.annotate("", xy=(0.9 + 0.08 * e / sp, 0.88 + 0.08 * n / sp), xytext=(0.9, 0.88), xycoords="axes fraction",
-                arrowprops={"arrowstyle": "-|>", "color": _rgb((86, 180, 233)), "lw": 2})
+                arrowprops={"arrowstyle": "-|>", "color": _rgb(palette.CURRENT), "lw": 2})
     ax.text(0.9, 0.78, f"current\n{100 * sp:.1f} cm/s\ntoward {math.degrees(math.atan2(e, n)) % 360:.0f}°",
             transform=ax.transAxes, ha="center", va="top", fontsize=8, color="0.25")
 
@@ -154,11 +155,11 @@ def _replay_map(res, plt, pre, figs) -> None:
             ax.plot(*_thin(y[ok], x[ok]), lw=2.0 if k == 0 else 1.1, color=_rgb(run.color), label=label,
                     zorder=5 if k == 0 else 3)
         ang = np.linspace(0, 2 * math.pi, 181)
-        ax.plot(te + res.radius_m * np.sin(ang), tn + res.radius_m * np.cos(ang), color=_rgb((220, 38, 127)), lw=1,
+        ax.plot(te + res.radius_m * np.sin(ang), tn + res.radius_m * np.cos(ang), color=_rgb(palette.TARGET), lw=1,
                 label=f"arrival radius {res.radius_m:g} m")
-        ax.plot([te], [tn], "+", ms=12, mew=2, color=_rgb((220, 38, 127)), label="target", zorder=7)
+        ax.plot([te], [tn], "+", ms=12, mew=2, color=_rgb(palette.TARGET), label="target", zorder=7)
         f0 = res.logged.table.iloc[0]
-        ax.plot([f0.y], [f0.x], "X", ms=9, color=_rgb((213, 94, 0)), label=f"fault at {res.fault_s:.0f} s", zorder=6)
+        ax.plot([f0.y], [f0.x], "X", ms=9, color=_rgb(palette.FAULT), label=f"fault at {res.fault_s:.0f} s", zorder=6)
         _map_axes(ax)
         if ia == 0:
             ax.set_title("the whole log")
@@ -205,9 +206,9 @@ def _replay_series(res, plt, pre, figs) -> None:
                 label="logged, before the fault")
         w = tp >= -pre_s
         a2.plot(tp[w], _wrapped_line(compass_deg(psip[w])), color=_rgb(res.logged.color), lw=1.2, ls="--")
-    a1.axhline(res.radius_m, color=_rgb((220, 38, 127)), lw=0.8, label=f"arrival radius {res.radius_m:g} m")
+    a1.axhline(res.radius_m, color=_rgb(palette.TARGET), lw=0.8, label=f"arrival radius {res.radius_m:g} m")
     for ax_ in (a1, a2):
-        ax_.axvline(0.0, color=_rgb((213, 94, 0)), lw=0.8)
+        ax_.axvline(0.0, color=_rgb(palette.FAULT), lw=0.8)
     a1.set_ylabel("distance to target [m]")
     a1.set_xlabel("time since the fault [s]")
     a1.legend(fontsize=7.5, loc="upper right")
@@ -244,9 +245,9 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
     fig, ax = plt.subplots(figsize=(7.5, 6.2))
     ax.plot(*_thin(y[inwin & ~settled], x[inwin & ~settled]), ".", ms=1.2, color="0.7",
             label="before the transient ended")
-    ax.plot(y[settled], x[settled], lw=0.6, color=_rgb((0, 114, 178)), label="spiral (used)")
+    ax.plot(y[settled], x[settled], lw=0.6, color=_rgb(palette.LOGGED), label="spiral (used)")
     ct, cx, cy = d["centroid_t"], d["centroid_x"], d["centroid_y"]
-    ax.plot(cy, cx, "o", ms=4, color=_rgb((213, 94, 0)), label=f"period centroids ({ct.size})", zorder=5)
+    ax.plot(cy, cx, "o", ms=4, color=_rgb(palette.PREDICTED), label=f"period centroids ({ct.size})", zorder=5)
     vx, vy = d["drift"]
     tm = np.array([ct[0], ct[-1]])
     lx = cx.mean() + vx * (tm - ct.mean())
@@ -255,9 +256,9 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
     # the switching axis through the first centroid, and the drift's angle from it
     L = 0.35 * max(np.ptp(x[inwin]), np.ptp(y[inwin]), 1.0)
     ax.annotate("", xy=(cy[0] + L * math.sin(cal.axis), cx[0] + L * math.cos(cal.axis)), xytext=(cy[0], cx[0]),
-                arrowprops={"arrowstyle": "-|>", "color": _rgb((0, 158, 115)), "lw": 1.6})
+                arrowprops={"arrowstyle": "-|>", "color": _rgb(palette.OPEN_LOOP), "lw": 1.6})
     ax.text(cy[0] + 1.05 * L * math.sin(cal.axis), cx[0] + 1.05 * L * math.cos(cal.axis),
-            f"switching axis σ = {math.degrees(cal.axis):.1f}°", color=_rgb((0, 120, 90)), fontsize=8)
+            f"switching axis σ = {math.degrees(cal.axis):.1f}°", color=_rgb(palette.OPEN_LOOP), fontsize=8)
     ax.set_title(f"Δψ = {math.degrees(cal.delta_psi):.2f}° from the switching axis to the drift")
     if cal.current is not None:
         _current_arrow(ax, cal.current.n, cal.current.e)
@@ -269,10 +270,10 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
                  fig))
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 5.4))
-    a1.plot(ct, cx - cx.mean(), "o", ms=3, color=_rgb((0, 114, 178)), label="centroid N − mean")
-    a1.plot(ct, cy - cy.mean(), "s", ms=3, color=_rgb((213, 94, 0)), label="centroid E − mean")
-    a1.plot(ct, vx * (ct - ct.mean()), color=_rgb((0, 114, 178)), lw=1)
-    a1.plot(ct, vy * (ct - ct.mean()), color=_rgb((213, 94, 0)), lw=1)
+    a1.plot(ct, cx - cx.mean(), "o", ms=3, color=_rgb(palette.LOGGED), label="centroid N − mean")
+    a1.plot(ct, cy - cy.mean(), "s", ms=3, color=_rgb(palette.PREDICTED), label="centroid E − mean")
+    a1.plot(ct, vx * (ct - ct.mean()), color=_rgb(palette.LOGGED), lw=1)
+    a1.plot(ct, vy * (ct - ct.mean()), color=_rgb(palette.PREDICTED), lw=1)
     a1.set_xlabel("time [s from log start]")
     a1.set_ylabel("position [m]")
     a1.legend(fontsize=7.5)
@@ -280,8 +281,8 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
     per = np.diff(up)
     k = np.arange(per.size)
     a2.plot(up[1:], per, ".-", lw=0.6, ms=3, color="0.3")
-    a2.axvline(cal.transient_end, color=_rgb((213, 94, 0)), lw=1, label=f"transient ended at {cal.transient_end:.1f} s")
-    a2.axhline(cal.period, color=_rgb((0, 158, 115)), lw=0.8, ls="--", label=f"T = {cal.period:.2f} s")
+    a2.axvline(cal.transient_end, color=_rgb(palette.FAULT), lw=1, label=f"transient ended at {cal.transient_end:.1f} s")
+    a2.axhline(cal.period, color=_rgb(palette.OPEN_LOOP), lw=0.8, ls="--", label=f"T = {cal.period:.2f} s")
     if per.size and k.size:
         med = float(np.median(per))
         a2.set_ylim(max(0.0, min(per.min(), med * 0.9)), min(per.max(), med * 1.6) * 1.02)

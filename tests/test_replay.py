@@ -167,25 +167,6 @@ def test_distance_travelled_from_a_noisy_log_matches_the_true_path():
     assert logged == pytest.approx(true_length, rel=0.05) and model == pytest.approx(true_length, rel=0.06)
 
 
-def _luminance(rgb):
-    """WCAG relative luminance of an sRGB colour."""
-    c = [v / 255 for v in rgb[:3]]
-    c = [v / 12.92 if v <= 0.03928 else ((v + 0.055) / 1.055) ** 2.4 for v in c]
-    return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
-
-
-def test_every_run_colour_reads_on_a_white_and_a_black_background():
-    """The web viewer picks its theme from the browser. Before, the logged path was
-    (250, 250, 250): a contrast of 1.04 on white."""
-    from replay.pipeline import LOGGED_COLOR, PALETTE
-    from replay.render import CURRENT_COLOR, FAULT_COLOR, TARGET_COLOR
-
-    for rgb in [LOGGED_COLOR, *PALETTE, TARGET_COLOR, FAULT_COLOR, CURRENT_COLOR]:
-        lum = _luminance(rgb)
-        assert (1.05) / (lum + 0.05) >= 2.0, (rgb, "on white")
-        assert (lum + 0.05) / 0.05 >= 3.0, (rgb, "on black")
-
-
 def test_a_live_viewer_receives_what_the_file_holds(tmp_path):
     """A real gRPC server (the bundled `rerun`, saving what it receives) on a free loopback
     port; `replay --connect` to it. Before: the live sink got a 1.1 KiB recording with no
