@@ -72,6 +72,46 @@ def _bounds(res, whole: bool = False):
     return (float(x.min() - m), float(x.max() + m)), (float(y.min() - m), float(y.max() + m))
 
 
+def _distance_range(res):
+    """The distance panel's y range: from 0 to the largest distance of the whole log (so
+    nothing is clipped when the whole log is framed), and at least 1.7 times the largest one in
+    the opening window, which leaves the top of the panel to the legend."""
+    tn, te = res.target["n"], res.target["e"]
+    d_all, d_win = [res.radius_m], [res.radius_m]
+    for _, run in _runs(res):
+        tab = run.table
+        d = np.hypot(tab.x.to_numpy(float) - tn, tab.y.to_numpy(float) - te)
+        t = tab.t.to_numpy(float)
+        d_all.append(np.nanmax(d, initial=0.0))
+        d_win.append(np.nanmax(d[(t >= -SERIES_BEFORE_S) & (t <= SERIES_AFTER_S)], initial=0.0))
+    pre = pre_fault(res)
+    if pre is not None:
+        d = np.hypot(pre[1] - tn, pre[2] - te)
+        d_all.append(np.nanmax(d, initial=0.0))
+        d_win.append(np.nanmax(d[pre[0] >= -SERIES_BEFORE_S], initial=0.0))
+    return (0.0, float(max(1.05 * max(d_all), 1.7 * max(d_win))))
+
+
+_SERIES_COLUMN = {"u": ("u", 1.0), "v": ("v", 1.0), "r": ("r", 180 / math.pi), "commands": ("a_p", 1.0)}
+
+
+def _y_range(res, key):
+    """A fixed y range, the whole log's values of every run with a margin: an automatic range
+    ends on the extreme values, where Rerun 0.47 leaves the edge's number out (the commands'
+    0 %, say), and follows the odd spike; None (automatic) for the rest."""
+    if key not in _SERIES_COLUMN:
+        return None
+    col, scale = _SERIES_COLUMN[key]
+    vals = [run.table[col].to_numpy(float) * scale for _, run in _runs(res) if col in run.table.columns]
+    vals = np.concatenate(vals) if vals else np.array([])
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return None
+    lo, hi = float(np.percentile(vals, 0.1)), float(np.percentile(vals, 99.9))
+    pad = 0.1 * max(hi - lo, 1e-3)
+    return (lo - pad, hi + pad)
+
+
 def blueprint(res):
     import rerun.blueprint as rrb
 
@@ -95,14 +135,20 @@ def blueprint(res):
         zoom = math.log2(156543.03 * math.cos(math.radians(lat0)) * 800 / max(span_m, 1.0))
         maps.append(rrb.MapView(origin="geo", name="geographic map (tiles need the network)",
                                 zoom=float(min(max(zoom, 1.0), 21.0))))
-    views = []
+    views = {}
     for key, title in SERIES:
         if key in ("u", "v") and no_dvl:
             title += " (not logged: no DVL; predicted only)"
-        views.append(rrb.TimeSeriesView(origin=f"series/{key}", name=title, time_ranges=[whole],
-                                        axis_x=rrb.TimeAxis(view_range=span),  # LinkToGlobal drops view_range (0.46)
-                                        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop,
-                                                                   visible=key == "distance")))
+        views[key] = rrb.TimeSeriesView(
+            origin=f"series/{key}", name=title, time_ranges=[whole],
+            axis_x=rrb.TimeAxis(view_range=span),  # LinkToGlobal drops view_range (0.47 too: ±30 s)
+            axis_y=rrb.ScalarAxis(range=_distance_range(res) if key == "distance" else _y_range(res, key)),
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=key == "distance"))
+    # yaw rate, surge and sway share a slot (tabs), so every panel is tall enough for the
+    # numbers on its axis: Rerun's plots put grid lines at powers of ten only, and label them
+    # only where they are 20-30 px apart
+    series = [views["distance"], views["psi"], views["commands"],
+              rrb.Tabs(views["r"], views["u"], views["v"], active_tab=0), views["position_error"]]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -113,7 +159,7 @@ def blueprint(res):
                                                      for k in ("EntityPath", "LogLevel", "Body")])),
                                column_shares=[1, 1]),
                 row_shares=[3, 1]),
-            rrb.Vertical(*views, row_shares=[3, 2, 2, 2, 1, 1, 2]),
+            rrb.Vertical(*series, row_shares=[3, 2, 2, 3, 2]),
             column_shares=[3, 2],
         ),
         rrb.TimePanel(timeline=SINCE, state="collapsed"),

@@ -481,6 +481,21 @@ def test_the_explanation_leads_with_the_time_budget(replayed):
     assert not any("arrived -" in e for e in out["explanations"])  # a signed number never says "later"
 
 
+def test_the_distance_panel_frames_the_whole_log_and_leaves_the_legend_room(replayed, incident):
+    """Before, the legend covered the distance curves; the panel's range now runs from 0 to
+    past the transit's start (hypot(60, 40) m from the target) and the opening two minutes
+    keep to its lower 60 %, under the legend."""
+    from replay.logs import read_log
+
+    out, rrd, _ = replayed
+    df = read_log(incident)
+    d = np.hypot(df.x - out["target"]["n"], df.y - out["target"]["e"]).to_numpy()
+    t = df.t.to_numpy() - out["fault_s"]
+    (dist,) = [r for r in _blueprint_values(rrd, "ScalarAxis:range") if r[0] == 0.0]
+    assert dist[1] >= math.hypot(60.0, 40.0)
+    assert np.nanmax(d[(t >= -10) & (t <= 120)]) <= 0.6 * dist[1]
+
+
 def _free_port():
     import socket
 
