@@ -534,9 +534,15 @@ def write_report_file(report: str, kind: str, result, log_paths, log_result, com
         write_report(tmp, kind, result, prov, df=log_result.table, fmt=Path(report).suffix)
 
 
-def levels_figure(rows, rec=None):
-    """Heat maps of Δψ and V_f over (a0, Δa); infeasible or unsettled pairs blank; with a
-    current, the pairs that beat it outlined."""
+SPARSE_CELL = 10  # scenarios: a success-map cell with fewer shows its count, not a share
+
+
+def levels_figure(rows, rec=None, tested=None, checks=None):
+    """Heat maps of Δψ and V_f over (a0, Δa) in viridis (read the same by colour-blind eyes);
+    infeasible or unsettled pairs blank. Marked on both: the pairs a trial tested (circles),
+    the pairs outside their hull, where every value is the model's extrapolation (hatched),
+    the recommended pairs against a current (star: best margin; diamond: smallest a0), the
+    pairs that beat the current (outlined), and a --log check that disagrees (a cross)."""
     plt = _mpl()
     a0s = sorted({r["a0"] for r in rows})
     das = sorted({r["da"] for r in rows})
@@ -546,7 +552,12 @@ def levels_figure(rows, rec=None):
             i, j = das.index(r["da"]), a0s.index(r["a0"])
             grids["delta_psi_deg"][i, j] = r["delta_psi_deg"]
             grids["v_f"][i, j] = 100 * r["v_f"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+
+    def at(a0, da):  # a pair in the grid's cell coordinates (pairs between cells in between)
+        return float(np.interp(a0, a0s, range(len(a0s)))), float(np.interp(da, das, range(len(das))))
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2))
+    handles = {}
     for ax, (q, title, fmt) in zip(axes, (("delta_psi_deg", "Δψ [°]", "{:.0f}"), ("v_f", "V_f [cm/s]", "{:.1f}"))):
         g = grids[q]
         im = ax.imshow(g, origin="lower", aspect="auto", cmap="viridis",
@@ -566,35 +577,85 @@ def levels_figure(rows, rec=None):
                     ax.text(j, i, fmt.format(g[i, j]), ha="center", va="center", fontsize=6.5,
                             color="k" if light else "w")
         fig.colorbar(im, ax=ax, shrink=0.85)
-        if rec is not None:
-            for r in rows:
-                if r.get("qualifies"):
-                    ax.add_patch(plt.Rectangle((a0s.index(r["a0"]) - 0.5, das.index(r["da"]) - 0.5), 1, 1, fill=False,
-                                               ec="#d55e00", lw=1.2))
+        for r in rows:
+            if r.get("extrapolated"):
+                handles["hatch"] = ax.add_patch(plt.Rectangle(
+                    (a0s.index(r["a0"]) - 0.5, das.index(r["da"]) - 0.5), 1, 1, fill=False, ec="0.85", lw=0,
+                    hatch="///", label="outside the tested pairs: the model's extrapolation"))
+            if rec is not None and r.get("qualifies"):
+                handles["beats"] = ax.add_patch(plt.Rectangle(
+                    (a0s.index(r["a0"]) - 0.5, das.index(r["da"]) - 0.5), 1, 1, fill=False,
+                    ec=_rgb(palette.FAULT), lw=1.2, label=f"V_f beats the current by {100 * rec['margin']:.0f} %"))
+        if tested:
+            xy = np.array([at(a, d) for a, d in tested])
+            ax.scatter(xy[:, 0], xy[:, 1], s=150, facecolors="none", edgecolors="w", linewidths=3.5, zorder=5)
+            handles["tested"] = ax.scatter(xy[:, 0], xy[:, 1], s=150, facecolors="none", edgecolors="k",
+                                           linewidths=1.5, zorder=6, label="tested (a trial ran there)")
+        for c in checks or ():
+            if c.get("agrees") is False:
+                x, y = at(c["a0"], c["da"])
+                handles["disagree"] = ax.scatter([x], [y], marker="X", s=120, color=_rgb(palette.FAULT),
+                                                 edgecolors="w", linewidths=0.8, zorder=8,
+                                                 label="DISAGREE: model against the trial's calibration")
+        for key, marker, label in (("best", "*", "recommended: best margin"),
+                                   ("smallest_a0", "D", "recommended: smallest a0")):
+            pair = (rec or {}).get(key)
+            if pair:
+                x, y = at(pair["a0"], pair["da"])
+                handles[key] = ax.scatter([x], [y], marker=marker, s=150 if marker == "*" else 70,
+                                          color=_rgb(palette.PREDICTED), edgecolors="w", linewidths=0.9, zorder=7,
+                                          label=label)
     if rec is not None:
-        fig.suptitle(f"outlined: V_f at least {1 + rec['margin']:.2f} x a current of {100 * rec['current']:.1f} cm/s",
-                     fontsize=9)
-    fig.tight_layout()
+        fig.suptitle(f"against a current of {100 * rec['current']:.1f} cm/s", fontsize=9)
+    if handles:
+        fig.legend(handles=list(handles.values()), loc="lower center", ncol=min(3, len(handles)), fontsize=8,
+                   frameon=False)
+    fig.tight_layout(rect=(0, 0.1 if handles else 0, 1, 1))
     return fig
 
 
-def success_map(table, x: str, y: str, v_f: float | None = None, bins: int = 16):
-    """The share of scenarios that got home, binned over two inputs."""
+SWEEP_LABELS = {"current_speed": "current speed [m/s]", "current_dir_deg": "current direction [° from North]",
+                "dpsi_error_deg": "error of the onboard Δψ̂ [°]", "start_distance": "start distance [m]",
+                "start_bearing_deg": "start bearing from the target [°]",
+                "start_heading_deg": "start heading [° from North]"}
+
+
+def success_map(table, x: str, y: str, v_f: float | None = None, bins: int | None = None):
+    """The share of scenarios that got home, binned over two inputs, in cividis (0 % and 100 %
+    told apart by any eye, and in grey print); each cell carries its count of scenarios, and a
+    cell of fewer than 10 is greyed and its share left unprinted, so an edge cell of one
+    scenario does not read as a solid 0 or 1. Unless `bins` is given, the grid is as fine as
+    about 20 scenarios a cell allow, from 4 x 4 to 16 x 16."""
     plt = _mpl()
+    if bins is None:
+        bins = int(min(16, max(4, math.isqrt(len(table) // 20))))
     xs, ys = table[x].to_numpy(float), table[y].to_numpy(float)
     ok = table.success.to_numpy(bool)
     xe = np.linspace(xs.min(), xs.max() + 1e-12, bins + 1)
     ye = np.linspace(ys.min(), ys.max() + 1e-12, bins + 1) if np.ptp(ys) > 0 else np.array([ys.min() - 0.5, ys.max() + 0.5])
     tot, _, _ = np.histogram2d(xs, ys, [xe, ye])
     good, _, _ = np.histogram2d(xs[ok], ys[ok], [xe, ye])
-    share = np.where(tot > 0, good / np.maximum(tot, 1), np.nan)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    share = np.where(tot >= SPARSE_CELL, good / np.maximum(tot, 1), np.nan)
+    fig, ax = plt.subplots(figsize=(8, 6))
     scale = 1 / v_f if v_f else 1.0
-    im = ax.pcolormesh(xe * scale, ye, share.T, cmap="RdYlGn", vmin=0, vmax=1, shading="flat")
-    fig.colorbar(im, ax=ax, label="share home")
-    ax.set_xlabel(f"{x} / V_f" if v_f else x)
-    ax.set_ylabel(y)
-    ax.set_title(f"{len(table):,} scenarios: share home over {x} and {y}")
+    ax.set_facecolor("0.85")  # a cell of too few scenarios
+    im = ax.pcolormesh(xe * scale, ye, share.T, cmap="cividis", vmin=0, vmax=1, shading="flat")
+    fig.colorbar(im, ax=ax, label="share that got home")
+    cx, cy = (xe[:-1] + xe[1:]) / 2 * scale, (ye[:-1] + ye[1:]) / 2
+    size = 6 if bins <= 16 else 4.5
+    for i in range(len(cx)):
+        for j in range(len(cy)):
+            n = int(tot[i, j])
+            if n == 0:
+                continue
+            text = f"{share[i, j]:.0%}\n{n}" if n >= SPARSE_CELL else f"n={n}"
+            dark = n < SPARSE_CELL or share[i, j] > 0.6  # cividis is light (yellow) at 1
+            ax.text(cx[i], cy[j], text, ha="center", va="center", fontsize=size, color="k" if dark else "w")
+    xl = SWEEP_LABELS.get(x, x)
+    ax.set_xlabel(f"{xl.split(' [')[0]} / V_f (V_f = {100 * v_f:.1f} cm/s)" if v_f else xl)
+    ax.set_ylabel(SWEEP_LABELS.get(y, y))
+    ax.set_title(f"{len(table):,} scenarios: share that got home (top), scenarios in the cell (below); "
+                 f"grey: fewer than {SPARSE_CELL}", fontsize=9)
     ax.grid(False)
     fig.tight_layout()
     return fig

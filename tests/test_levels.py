@@ -126,3 +126,36 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     wrong = run_cli("levels", "--vehicle", "medusa", "--a0", "50", "--da", "15", "--log", log)
     assert wrong.returncode == 0 and wrong.stdout.count("DISAGREE") == 3
+
+
+def _levels_fig():
+    from replay.report import levels_figure
+
+    rows = [{"a0": a0, "da": da, "settled": True, "delta_psi_deg": -50.0 - a0 / 10 - da, "v_f": 0.05 + da / 1000,
+             "extrapolated": (a0, da) == (50, 20), "qualifies": da == 20}
+            for a0 in (40, 50) for da in (10, 20)]
+    rec = {"current": 0.03, "margin": 0.2, "best": {"a0": 50, "da": 10}, "smallest_a0": {"a0": 40, "da": 20}}
+    checks = [{"a0": 40, "da": 10, "agrees": False}, {"a0": 50, "da": 10, "agrees": True}]
+    return levels_figure(rows, rec, tested=[(40, 10), (45, 15)], checks=checks)
+
+
+def test_the_levels_plot_marks_the_recommended_tested_extrapolated_and_disagreeing_pairs():
+    """Before, the plot had none of these marks: the recommendation, what a trial ran and a
+    DISAGREE were in the text only."""
+    fig = _levels_fig()
+    labels = {h.get_label() for h in fig.legends[0].legend_handles}
+    assert {"tested (a trial ran there)", "recommended: best margin", "recommended: smallest a0",
+            "DISAGREE: model against the trial's calibration",
+            "outside the tested pairs: the model's extrapolation"} <= labels
+    for ax in fig.axes[:2]:  # the two maps (then their colour bars)
+        marks = {c.get_label(): c.get_offsets().data.tolist() for c in ax.collections if c.get_label() in labels}
+        # cell coordinates: a0 40, 50 are columns 0, 1 and Δa 10, 20 rows 0, 1; 45/15 lies between
+        assert marks["recommended: best margin"] == [[1.0, 0.0]]
+        assert marks["recommended: smallest a0"] == [[0.0, 1.0]]
+        assert marks["tested (a trial ran there)"] == [[0.0, 0.0], [0.5, 0.5]]
+        assert marks["DISAGREE: model against the trial's calibration"] == [[0.0, 0.0]]
+        hatched = [p for p in ax.patches if p.get_hatch()]
+        assert [(p.get_x(), p.get_y()) for p in hatched] == [(0.5, 0.5)]  # the cell of (50, 20)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

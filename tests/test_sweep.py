@@ -102,3 +102,43 @@ def test_a_start_bearing_places_every_run_where_the_incident_began(tmp_path):
     assert run_cli("sweep", "--vehicle", "medusa", "--n", "10", "--duration", "200", "--scheduler", "synchronous",
                    "-o", free).returncode == 0
     assert pd.read_parquet(free).start_bearing_deg.nunique() == 10
+
+
+def _map(n, seed=0):
+    from replay.report import success_map
+
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0.0, 0.1, n)
+    speed[:2] = 0.0, 0.1  # the bins' edges are the ends of the range: 0.05 is an edge
+    t = pd.DataFrame({"current_speed": speed, "start_bearing_deg": rng.uniform(0, 360, n), "success": speed < 0.05})
+    return success_map(t, "current_speed", "start_bearing_deg", v_f=0.1), t
+
+
+def test_the_success_map_is_colour_blind_safe_and_counts_its_cells():
+    """Before: RdYlGn (0 % and 100 % the same olive under deuteranopia), no counts, raw column
+    names on the axes, and a 16 x 16 grid whatever the number of scenarios."""
+    import matplotlib.pyplot as plt
+
+    fig, t = _map(400)
+    ax = fig.axes[0]
+    (mesh,) = ax.collections
+    assert mesh.get_cmap().name == "cividis"
+    share = np.ma.filled(mesh.get_array(), np.nan).reshape(4, 4)  # 400 scenarios: 4 x 4, ~25 a cell
+    # success is speed < 0.05 = half the range: the left two columns all home, the right two none
+    assert np.all(share[:, :2] == 1.0) and np.all(share[:, 2:] == 0.0)
+    counts = [int(x.get_text().split("\n")[1]) for x in ax.texts]
+    assert sum(counts) == len(t)
+    assert ax.get_xlabel().startswith("current speed / V_f") and ax.get_ylabel() == "start bearing from the target [°]"
+    plt.close(fig)
+
+
+def test_a_cell_of_few_scenarios_shows_its_count_not_a_share():
+    import matplotlib.pyplot as plt
+
+    fig, t = _map(30)  # 4 x 4 cells of about 2
+    ax = fig.axes[0]
+    (mesh,) = ax.collections
+    assert np.ma.getmaskarray(mesh.get_array()).all() or np.isnan(np.ma.filled(mesh.get_array(), np.nan)).all()
+    assert all(x.get_text().startswith("n=") for x in ax.texts)
+    assert sum(int(x.get_text()[2:]) for x in ax.texts) == len(t)
+    plt.close(fig)

@@ -107,11 +107,11 @@ def write_csv(output, rows, rec) -> None:
         pd.DataFrame(lv.flat_rows(rows, rec is not None)).to_csv(tmp, index=False, float_format="%.6g")
 
 
-def write_plot(plot, rows, rec) -> None:
+def write_plot(plot, t) -> None:
     from ..io_util import atomic_path
     from ..report import levels_figure
 
-    fig = levels_figure(rows, rec)
+    fig = levels_figure(t["rows"], t["rec"], t["tested"], t["checks"])
     with atomic_path(plot) as tmp:
         fig.savefig(tmp, format=Path(plot).suffix[1:], metadata={"Date": None} if plot.endswith(".svg") else None)
 
@@ -242,7 +242,7 @@ def register(group):
         if output:
             write_csv(output, t["rows"], t["rec"])
         if plot:
-            write_plot(plot, t["rows"], t["rec"])
+            write_plot(plot, t)
         if as_json:
             emit_json(to_json(t))
             return
