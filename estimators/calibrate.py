@@ -15,7 +15,7 @@ from .smoothing import t_quantile
 
 from .current import Current, constant_phases, current_from_circles
 from .errors import EstimationError, TooLittleData
-from .outliers import reject_multipath
+from .outliers import fix_interval, reject_multipath
 from .regression import fit_drift, segment_centroids, slope_covariance
 from .spiral import Switches, controller_tick, find_switches, switching_axis, wrap
 
@@ -104,8 +104,27 @@ class Calibration:
             # without a measured current: how far each cm/s of it can move Δψ [deg], beyond the interval
             "unmeasured_current_deg_per_cm_s": None if self.current is not None or not self.v_f > 0 else
             deg(math.atan(0.01 / self.v_f)) if self.v_f > 0.01 else 90.0,
+            "positions": self.positions(),
             "warnings": list(self.warnings),
         }
+
+    def positions(self) -> dict:
+        """What the window's positions held: their interval (a GPS's fix interval under an
+        interpolated track), the fixes that jumped by metres (multipath) and were replaced, the
+        stretches without a position, the periods dropped for it."""
+        d = self.detail
+        fi = d.get("fix_interval_s")
+        return {"interval_s": None if fi is None or not math.isfinite(fi) else fi,
+                "multipath_jumps": d.get("multipath_jumps"), "gaps": d.get("gaps"), "gap_s": d.get("gap_s"),
+                "periods_dropped": d.get("periods_dropped")}
+
+    def positions_line(self) -> str:
+        g = self.positions()
+        every = f"one every {g['interval_s']:.1f} s" if g["interval_s"] else "interval unknown"
+        jumps = g["multipath_jumps"] or "none"
+        gaps = f"{g['gaps']} gap(s) without a position ({g['gap_s']:.0f} s in all)" if g["gaps"] else "no gaps"
+        dropped = f"; {g['periods_dropped']} period(s) dropped for coverage" if g["periods_dropped"] else ""
+        return (f"positions: {every}; {jumps} jumped by metres (multipath) and were replaced; {gaps}" + dropped)
 
 
 def _column(df: pd.DataFrame, name: str) -> np.ndarray | None:
@@ -216,7 +235,10 @@ def _current_note(current, given, vx, vy) -> str:
 def _drift(t, x, y, bounds, warnings):
     """The period centroids and the straight-line drift through them (multipath jumps out)."""
     n_periods = bounds.size - 1
+    x0, y0 = x, y
     x, y, jumps = reject_multipath(t, x, y)
+    with np.errstate(invalid="ignore"):
+        replaced = np.isfinite(x0) & np.isfinite(y0) & ((x != x0) | (y != y0))
     if jumps:
         warnings.append(f"{jumps} GPS fix(es) jumped by metres from the track (multipath) and were replaced by the "
                         "local median path before averaging")
@@ -226,7 +248,15 @@ def _drift(t, x, y, bounds, warnings):
     if cent.mid.size < n_periods:
         warnings.append(f"{n_periods - cent.mid.size} period(s) with less than 80 % position coverage dropped")
     fx, fy = fit_drift(cent.mid, cent.x, cent.y)
-    return cent, fx, fy, slope_covariance(cent.mid, fx, fy)
+    # dropouts: the stretches of the window without a position (beyond the ingest's max gap)
+    missing = ~(np.isfinite(x0) & np.isfinite(y0))
+    starts = np.flatnonzero(missing & ~np.concatenate([[False], missing[:-1]]))
+    dt = np.diff(t, append=t[-1]) if t.size else t
+    data = {"fix_interval_s": fix_interval(t, x0), "multipath_jumps": int(jumps),
+            "replaced_t": t[replaced], "replaced_x": x0[replaced], "replaced_y": y0[replaced],
+            "gaps": int(starts.size), "gap_s": float(dt[missing].sum()),
+            "periods_dropped": int(n_periods - cent.mid.size)}
+    return cent, fx, fy, slope_covariance(cent.mid, fx, fy), data
 
 
 def _axis(t, psi_u, sw, first, bounds, axis):
@@ -332,7 +362,7 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
             raise _homing_refusal(ax_all.spread)
     check_revolutions(t, psi_u, sw.up, sw.source)
     first, bounds = _steady_periods(t, sw, a_p, warnings)
-    cent, fx, fy, cov_xy = _drift(t, x, y, bounds, warnings)
+    cent, fx, fy, cov_xy, data = _drift(t, x, y, bounds, warnings)
     vx, vy = fx.slope, fy.slope
     if current is not None:
         vx, vy = vx - current.n, vy - current.e
@@ -358,5 +388,5 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         course=course, current=current, switch_source=sw.source, window=(float(t[0]), float(t[-1])),
         warnings=warnings + ([] if float(cent.mid[-1] - cent.mid[0]) > 0 else ["degenerate period timing"]),
         detail={"up": np.asarray(sw.up, float), "first": int(first), "centroid_t": cent.mid, "centroid_x": cent.x,
-                "centroid_y": cent.y, "drift": (fx.slope, fy.slope)},
+                "centroid_y": cent.y, "drift": (fx.slope, fy.slope), **data},
     )

@@ -16,16 +16,24 @@ WINDOW_S = 3.0
 
 def fix_interval(t: np.ndarray, x: np.ndarray) -> float:
     """The interval [s] between the fixes behind an interpolated track: the rows between two
-    fixes lie on a straight line, so the kinks mark the fixes."""
+    fixes lie on a straight line in time, so the changes of slope mark the fixes. (Slopes in
+    time, not second differences of the rows: rows at jittered times, or at the command
+    switches, make a straight line's second differences nonzero, and every row looked like a
+    fix.) A fix between two rows bends the line at both of them: they count once."""
     ok = np.isfinite(x)
     tt, xx = t[ok], x[ok]
     if tt.size < 5:
         return float("nan")
-    d2 = np.abs(np.diff(xx, 2))
-    scale = max(float(np.median(np.abs(np.diff(xx)))), 1e-9)
-    kinks = tt[1:-1][d2 > 1e-6 * scale]
+    dt = np.diff(tt)
+    step = dt > 0
+    slope = np.diff(xx)[step] / dt[step]
+    ends = tt[1:][step]  # the row at the end of each segment
+    scale = max(float(np.median(np.abs(slope))), 1e-9)
+    at = np.flatnonzero(np.abs(np.diff(slope)) > 1e-6 * scale)
+    # a fix between two rows bends the line at both: one fix is a run of adjacent kinks
+    kinks = ends[:-1][at[np.diff(at, prepend=-2) > 1]]
     if kinks.size < 3:
-        return float(np.median(np.diff(tt)))
+        return float(np.median(dt))
     return float(np.median(np.diff(kinks)))
 
 

@@ -134,10 +134,11 @@ def _replay_runs(res):
 
 
 def _replay_map(res, plt, pre, figs) -> None:
-    """The map: the whole log, and the homing enlarged."""
+    """The map: the homing, enlarged (left, the larger panel), and the whole log."""
     runs = _replay_runs(res)
     tn, te = res.target["n"], res.target["e"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5.4), gridspec_kw={"width_ratios": [1, 1]})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5.8), gridspec_kw={"width_ratios": [1.6, 1]})
+    axes = axes[::-1]  # drawn as [whole, homing]; the homing is the left panel
     for ia, ax in enumerate(axes):
         if pre is not None:
             tp, xp, yp = pre[0], pre[1], pre[2]
@@ -164,22 +165,23 @@ def _replay_map(res, plt, pre, figs) -> None:
         if ia == 0:
             ax.set_title("the whole log")
             _current_arrow(ax, *res.current)
-        else:  # the homing: every run after the fault and the arrival circle
-            xs = np.concatenate([r.table.x.to_numpy(float) for _, r in runs] + [[tn - res.radius_m, tn + res.radius_m]])
-            ys = np.concatenate([r.table.y.to_numpy(float) for _, r in runs] + [[te - res.radius_m, te + res.radius_m]])
+        else:  # the homing: the logged and predicted paths after the fault, and the arrival circle (a
+            # what-if that wanders off would zoom it out: it is on the whole log's panel)
+            xs = np.concatenate([r.table.x.to_numpy(float) for _, r in runs[:2]] + [[tn - res.radius_m, tn + res.radius_m]])
+            ys = np.concatenate([r.table.y.to_numpy(float) for _, r in runs[:2]] + [[te - res.radius_m, te + res.radius_m]])
             ok = np.isfinite(xs) & np.isfinite(ys)
             (x0, x1), (y0, y1) = np.percentile(xs[ok], [0, 100]), np.percentile(ys[ok], [0, 100])
             half = 0.55 * max(x1 - x0, y1 - y0, 2 * res.radius_m)
             cx_, cy_ = (x0 + x1) / 2, (y0 + y1) / 2
             ax.set_xlim(cy_ - half, cy_ + half)
             ax.set_ylim(cx_ - half, cx_ + half)
-            ax.set_aspect("equal", adjustable="box")
-            ax.set_title("after the fault")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_title("after the fault (enlarged)")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7.5, frameon=False)
     fig.suptitle("Track: logged against the model's predictions", fontsize=10)
     fig.tight_layout(rect=(0, 0.13, 1, 1))
-    figs.append(("The map, North up, East right, in metres of the log's frame; right, the homing enlarged. "
+    figs.append(("The map, North up, East right, in metres of the log's frame; left, the homing enlarged; right, the whole log. "
                  f"The logged fixes are grey dots; the logged line is their {SMOOTH_S:g} s moving average.", fig))
 
 
@@ -248,26 +250,42 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
     ax.plot(y[settled], x[settled], lw=0.6, color=_rgb(palette.LOGGED), label="spiral (used)")
     ct, cx, cy = d["centroid_t"], d["centroid_x"], d["centroid_y"]
     ax.plot(cy, cx, "o", ms=4, color=_rgb(palette.PREDICTED), label=f"period centroids ({ct.size})", zorder=5)
-    vx, vy = d["drift"]
+    rx, ry = d.get("replaced_x", np.array([])), d.get("replaced_y", np.array([]))
+    if rx.size:
+        ax.plot(*_thin(ry, rx), "x", ms=3.5, mew=0.8, color=_rgb(palette.FAULT), zorder=4,
+                label=f"GPS fixes that jumped (multipath): {d.get('multipath_jumps', 0)}, replaced")
+    vx, vy = d["drift"]  # as measured: the current is still in it
     tm = np.array([ct[0], ct[-1]])
     lx = cx.mean() + vx * (tm - ct.mean())
     ly = cy.mean() + vy * (tm - ct.mean())
-    ax.plot(ly, lx, "-", lw=1.6, color="k", label=f"fitted drift, {100 * math.hypot(vx, vy):.2f} cm/s", zorder=6)
+    cur = cal.current
+    if cur is None:
+        ax.plot(ly, lx, "-", lw=1.6, color="k", zorder=6, label=f"fitted drift: V_f = {100 * cal.v_f:.2f} cm/s")
+    else:
+        # the drift Δψ and V_f come from: the measured one less the current, drawn from the same start
+        ax.plot(ly, lx, "--", lw=1.2, color="0.45", zorder=6,
+                label=f"drift as measured (with the current): {100 * math.hypot(vx, vy):.2f} cm/s")
+        dt = tm[1] - tm[0]
+        ax.plot([ly[0], ly[0] + (vy - cur.e) * dt], [lx[0], lx[0] + (vx - cur.n) * dt], "-", lw=1.8, color="k",
+                zorder=7, label=f"drift less the current: V_f = {100 * cal.v_f:.2f} cm/s")
     # the switching axis through the first centroid, and the drift's angle from it
     L = 0.35 * max(np.ptp(x[inwin]), np.ptp(y[inwin]), 1.0)
     ax.annotate("", xy=(cy[0] + L * math.sin(cal.axis), cx[0] + L * math.cos(cal.axis)), xytext=(cy[0], cx[0]),
                 arrowprops={"arrowstyle": "-|>", "color": _rgb(palette.OPEN_LOOP), "lw": 1.6})
     ax.text(cy[0] + 1.05 * L * math.sin(cal.axis), cx[0] + 1.05 * L * math.cos(cal.axis),
             f"switching axis σ = {math.degrees(cal.axis):.1f}°", color=_rgb(palette.OPEN_LOOP), fontsize=8)
-    ax.set_title(f"Δψ = {math.degrees(cal.delta_psi):.2f}° from the switching axis to the drift")
-    if cal.current is not None:
-        _current_arrow(ax, cal.current.n, cal.current.e)
+    ax.set_title(f"Δψ = {math.degrees(cal.delta_psi):.2f}° from the switching axis to the drift"
+                 + (" less the current" if cur is not None else ""))
+    if cur is not None:
+        _current_arrow(ax, cur.n, cur.e)
     _map_axes(ax)
     ax.legend(loc="lower left", fontsize=7.5, framealpha=0.9)
     fig.tight_layout()
     figs.append(("The spiral, North up, with the centroid of each whole period and the line fitted through "
-                 "them: its direction from the switching axis is Δψ, its slope V_f (before any current is taken out).",
-                 fig))
+                 "them" + (": less the measured current (solid), its direction from the switching axis is Δψ and its "
+                           "speed V_f; dashed, the drift as measured, with the current in it." if cal.current is not None
+                           else ": its direction from the switching axis is Δψ, its slope V_f (no current measured: any "
+                                "current is in both)."), fig))
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 5.4))
     a1.plot(ct, cx - cx.mean(), "o", ms=3, color=_rgb(palette.LOGGED), label="centroid N − mean")
@@ -381,12 +399,15 @@ def replay_sections(res, prov: Provenance) -> tuple[str, str, list]:
              ("Provenance", _prov_items(prov))])
 
 
-def calibration_sections(cal, prov: Provenance) -> tuple[str, str, list]:
+def _calibration_key(cal) -> list:
     j = cal.to_json()
-    key = [("p", f"Δψ = {j['delta_psi_deg']:.2f}° (95 % CI {j['delta_psi_ci_deg'][0]:.2f} … "
-                 f"{j['delta_psi_ci_deg'][1]:.2f}°): the value to load onboard."),
+    lo, hi = j["delta_psi_ci_deg"]
+    key = [("p", f"Δψ = {j['delta_psi_deg']:.2f}° (95 % CI {lo:.2f} … {hi:.2f}°): the value to load onboard"
+                 + ("." if cal.current is not None else
+                    f" if the trial had no current (each cm/s unmeasured moves it by up to "
+                    f"±{j['unmeasured_current_deg_per_cm_s']:.1f}°).")),
            ("table", (["quantity", "value", "95 % CI"], [
-               ["Δψ", f"{j['delta_psi_deg']:.2f}°", f"{j['delta_psi_ci_deg'][0]:.2f} … {j['delta_psi_ci_deg'][1]:.2f}°"],
+               ["Δψ", f"{j['delta_psi_deg']:.2f}°", f"{lo:.2f} … {hi:.2f}°"],
                ["V_f", f"{100 * cal.v_f:.2f} cm/s", f"{100 * cal.v_f_ci[0]:.2f} … {100 * cal.v_f_ci[1]:.2f} cm/s"],
                ["period T", f"{cal.period:.2f} s", f"over {cal.cycles} whole periods"],
                ["switching axis σ", f"{math.degrees(cal.axis):.2f}°", f"± {math.degrees(cal.axis_se):.2f}° (1 se)"],
@@ -395,15 +416,82 @@ def calibration_sections(cal, prov: Provenance) -> tuple[str, str, list]:
                ["commands", f"a0 = {cal.a0 if cal.a0 is not None else '?'}, Δa = {cal.da if cal.da is not None else '?'}",
                 f"switches from the {cal.switch_source}"],
                ["window", f"{cal.window[0]:.1f} … {cal.window[1]:.1f} s", ""],
-           ]))]
+           ])),
+           ("p", cal.positions_line() + ".")]
     if cal.current is not None:
         key.append(("p", f"Current {100 * cal.current.n:.2f} N, {100 * cal.current.e:.2f} E cm/s, from "
                          f"{cal.current.turns} turns at a constant command, taken out of V_f and Δψ."))
-    notes = [("ul", list(cal.warnings))] if cal.warnings else [("p", "None.")]
+    return key
+
+
+def _notes(cal) -> list:
+    return [("ul", list(cal.warnings))] if cal.warnings else [("p", "None.")]
+
+
+def _phase_row(i, p, r) -> list:
+    head = [str(i), f"{p.start:.1f} … {p.end:.1f} s", f"{p.a0:g} / {p.da:g}"]
+    c = r.calibration
+    if c is None:
+        return head + [f"not calibrated: {r.reason}", "", "", ""]
+    j = c.to_json()
+    lo, hi = j["delta_psi_ci_deg"]
+    return head + [f"{j['delta_psi_deg']:.2f}° ({lo:.2f} … {hi:.2f})",
+                   f"{100 * c.v_f:.2f} ({100 * c.v_f_ci[0]:.2f} … {100 * c.v_f_ci[1]:.2f}) cm/s",
+                   f"{c.period:.2f} s", f"{c.cycles}"]
+
+
+def calibration_sections(cal, prov: Provenance, trial=None) -> tuple[str, str, list]:
+    """One calibration: its result, figures and notes. A trial of several level pairs: the
+    phases in a table, the current, then a section for each spiral phase (its own table,
+    figures and notes; figures numbered in phase order, as `calibration_report_figures` draws
+    them)."""
     name = Path(prov.files[0][0]).name if prov.files else "log"
-    return (f"Calibration trial: {name}", _prov_line(prov),
-            [("Result", key), ("Spiral", [("figures", 0)]), ("Drift and transient", [("figures", 1)]),
-             ("Notes", notes), ("Provenance", _prov_items(prov))])
+    if trial is None:
+        body = [("Result", _calibration_key(cal)), ("Spiral", [("figures", 0)]),
+                ("Drift and transient", [("figures", 1)]), ("Notes", _notes(cal))]
+        return f"Calibration trial: {name}", _prov_line(prov), body + [("Provenance", _prov_items(prov))]
+    number = {r.phase.start: k for k, r in enumerate(trial.phases)}
+    rows = []
+    for p in trial.all_phases or [r.phase for r in trial.phases]:
+        if p.kind == "spiral":
+            k = number[p.start]
+            rows.append(_phase_row(k + 1, p, trial.phases[k]))
+        else:
+            what = f"constant command a_p = {p.levels[0]:g} (circles: the current)" if p.kind == "constant" \
+                else "no single-thruster switching law (idle, manual or transit)"
+            rows.append(["–", f"{p.start:.1f} … {p.end:.1f} s", "", what, "", "", ""])
+    cur = trial.current
+    if cur is not None:
+        (n0, n1), (e0, e1) = cur.ci()
+        cur_text = (f"Current {100 * cur.n:.2f} N, {100 * cur.e:.2f} E cm/s (95 % CI N {100 * n0:.2f} … {100 * n1:.2f}, "
+                    f"E {100 * e0:.2f} … {100 * e1:.2f}), {trial.current_source}; taken out of every phase's V_f and Δψ.")
+    else:
+        cur_text = f"Current: {trial.current_source}; V_f and Δψ of every phase include it."
+    n = len(trial.phases)
+    body = [("Phases", [("p", f"{n} spiral phases, one for each level pair: each has the Δψ to load onboard for its "
+                              "a0 and Δa, and a section of its own below."),
+                        ("table", (["phase", "window", "a0 / Δa", "Δψ (95 % CI)", "V_f (95 % CI)", "T", "periods"],
+                                   rows)),
+                        ("p", cur_text)])]
+    fig = 0
+    for k, r in enumerate(trial.phases):
+        p = r.phase
+        head = f"Phase {k + 1}: a0 = {p.a0:g}, Δa = {p.da:g} ({p.start:.1f} … {p.end:.1f} s)"
+        if r.calibration is None:
+            body.append((head, [("p", f"Not calibrated: {r.reason}.")]))
+            continue
+        body.append((head, _calibration_key(r.calibration) + [("figures", fig), ("figures", fig + 1), ("p", "Notes:")]
+                     + _notes(r.calibration)))
+        fig += 2
+    return (f"Calibration trial: {name} ({n} level pairs)", _prov_line(prov),
+            body + [("Provenance", _prov_items(prov))])
+
+
+def calibration_report_figures(cal, df, trial=None) -> list:
+    """The figures of `calibration_sections`, in its order."""
+    if trial is None:
+        return calibration_figures(cal, df)
+    return [f for r in trial.phases if r.calibration is not None for f in calibration_figures(r.calibration, df)]
 
 
 def _prov_line(prov: Provenance) -> str:
@@ -442,79 +530,232 @@ def _html(title, sub, sections, figs) -> str:
     return "\n".join(out)
 
 
-def _pdf(path, title, sub, sections, figs) -> None:
-    """A4 pages: the text sections laid out as lines, then one figure per page."""
-    import textwrap
+A4 = (8.27, 11.69)  # inches: every page of a PDF report, the figures' pages included
+_MARGIN = 0.55  # inches, left and right
+_TOP, _BOTTOM = 0.6, 0.5  # inches
+_STYLE = {"title": (14, "bold"), "sub": (8, "normal"), "head": (11, "bold"), "text": (8.5, "normal"),
+          "caption": (7.5, "normal"), "cell": (7.5, "normal"), "cellhead": (7.5, "bold")}
+_LEAD = 1.45  # line height, in font sizes
+_FONT = "DejaVu Sans"  # matplotlib's own font: it has every glyph the reports print (Δ, ψ, ±, …, −)
 
+
+def _text_width(text: str, size: float, weight: str = "normal") -> float:
+    """The width of `text` in points, as matplotlib will set it."""
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import TextToPath
+
+    prop = FontProperties(family=_FONT, size=size, weight=weight)
+    return TextToPath().get_text_width_height_descent(text, prop, ismath=False)[0]
+
+
+def _wrap_to(text: str, width_pt: float, size: float, weight: str = "normal") -> list[str]:
+    """`text` in lines no wider than `width_pt`: at spaces where it can, anywhere where a word
+    (a SHA-256, a path) is itself too wide."""
+    out, line = [], ""
+    for word in text.split(" "):
+        trial = f"{line} {word}" if line else word
+        if _text_width(trial, size, weight) <= width_pt:
+            line = trial
+            continue
+        if line:
+            out.append(line)
+        line = ""
+        while _text_width(word, size, weight) > width_pt and len(word) > 1:
+            k = len(word)
+            while k > 1 and _text_width(word[:k], size, weight) > width_pt:
+                k -= 1
+            out.append(word[:k])
+            word = word[k:]
+        line = word
+    return out + ([line] if line or not out else [])
+
+
+def table_layout(head, rows, width_pt: float, size: float = _STYLE["cell"][0]):
+    """Column widths (points) for a table that fits `width_pt`, and each row's cells as wrapped
+    lines: every column gets its natural width while they fit; then the widest columns are
+    narrowed, in turn, to a share of what is left, and their cells wrap."""
+    gap = 1.2 * size
+    cells = [[str(c) for c in r] for r in [head, *rows]]
+    n = len(head)
+    natural = [max(_text_width(r[i], size, "bold" if k == 0 else "normal") for k, r in enumerate(cells))
+               for i in range(n)]
+    widths = list(natural)
+    room = width_pt - gap * (n - 1)
+    while sum(widths) > room:
+        i = int(np.argmax(widths))
+        others = sum(widths) - widths[i]
+        widths[i] = max(room - others, room / n)
+        if sum(widths) > room:  # still too wide: every column to its share
+            widths = [min(w, room / n) for w in widths]
+            break
+    wrapped = [[_wrap_to(c, widths[i], size, "bold" if k == 0 else "normal") for i, c in enumerate(r)]
+               for k, r in enumerate(cells)]
+    return widths, gap, wrapped
+
+
+def _flow(sections):
+    """The report as a flow of blocks, in the order the HTML gives them: (kind, payload)."""
+    out = []
+    for head, items in sections:
+        out.append(("head", head))
+        for kind, payload in items:
+            if kind == "p":
+                out.append(("text", payload))
+            elif kind == "ul":
+                out += [("bullet", x) for x in payload]
+            elif kind == "table":
+                out.append(("table", payload))
+            elif kind == "figures":
+                out.append(("figure", payload))
+    return out
+
+
+class _Pages:
+    """A4 pages filled top down. A page holds text and at most one figure: the figure is drawn
+    on its own canvas, which becomes the page (resized to A4, its axes, texts and legends moved
+    into their box), and the page's text is drawn onto it; all in vector, nothing rasterised."""
+
+    def __init__(self, pdf, plt):
+        self.pdf, self.plt = pdf, plt
+        self.items, self.fig, self.y = [], None, A4[1] - _TOP  # y: inches from the bottom
+
+    def room(self) -> float:
+        return self.y - _BOTTOM
+
+    def line(self, text, style, indent=0.0):
+        size, weight = _STYLE[style]
+        h = size * _LEAD / 72
+        if self.room() < h:
+            self.flush()
+        self.items.append((_MARGIN + indent, self.y, text, size, weight))
+        self.y -= h
+
+    def lines(self, text, style, indent=0.0, first="", cont=""):
+        size, weight = _STYLE[style]
+        width = (A4[0] - 2 * _MARGIN - indent) * 72 - _text_width(first, size, weight)
+        for k, s in enumerate(_wrap_to(text, width, size, weight)):
+            self.line((first if k == 0 else cont) + s, style, indent)
+
+    def table(self, head, rows):
+        size = _STYLE["cell"][0]
+        widths, gap, wrapped = table_layout(head, rows, (A4[0] - 2 * _MARGIN) * 72)
+        h = size * _LEAD / 72
+        for k, row in enumerate(wrapped):
+            height = h * max(len(c) for c in row)
+            if self.room() < height:
+                self.flush()
+            x = _MARGIN
+            for i, cell in enumerate(row):
+                for m, s in enumerate(cell):
+                    w = _text_width(s, size, "bold" if k == 0 else "normal")
+                    xi = x if i == 0 else x + widths[i] / 72 - w / 72  # numbers to the right
+                    self.items.append((xi, self.y - m * h, s, size, "bold" if k == 0 else "normal"))
+                x += (widths[i] + gap) / 72
+            self.y -= height
+        self.y -= h / 2
+
+    def figure_room(self, fig, caption) -> float:
+        """The least room (inches) `fig` takes with its caption: 60 % of its height at the
+        page's width; less room than that and it starts the next page."""
+        w, h = fig.get_size_inches()
+        avail_w = A4[0] - 2 * _MARGIN
+        return 0.6 * h * min(1.0, avail_w / w) + self._caption_height(caption)
+
+    @staticmethod
+    def _caption_height(caption) -> float:
+        size = _STYLE["caption"][0]
+        return size * _LEAD / 72 * len(_wrap_to(caption, (A4[0] - 2 * _MARGIN) * 72, size)) + 0.1
+
+    def figure(self, fig, caption):
+        w, h = fig.get_size_inches()
+        avail_w = A4[0] - 2 * _MARGIN
+        cap = self._caption_height(caption)
+        scale = min(1.0, avail_w / w)
+        if self.fig is not None or self.room() < self.figure_room(fig, caption):
+            self.flush()
+        scale = min(scale, (self.room() - cap) / h)
+        bw, bh = w * scale, h * scale
+        x0, y0 = (A4[0] - bw) / 2, self.y - bh
+        _move_into(fig, (x0 / A4[0], y0 / A4[1], bw / A4[0], bh / A4[1]))
+        self.fig = fig
+        self.y = y0 - 0.05
+        self.lines(caption, "caption")
+        self.y -= 0.1
+
+    def flush(self):
+        if not self.items and self.fig is None:
+            return
+        page = self.fig if self.fig is not None else self.plt.figure(figsize=A4)
+        for x, y, text, size, weight in self.items:
+            page.text(x / A4[0], y / A4[1], text, fontsize=size, weight=weight, family=_FONT, va="top",
+                      color="0.25" if size == _STYLE["caption"][0] and weight == "normal" else "k")
+        self.pdf.savefig(page)
+        if self.fig is None:
+            self.plt.close(page)
+        self.items, self.fig, self.y = [], None, A4[1] - _TOP
+
+
+def _move_into(fig, box) -> None:
+    """Resize `fig` to an A4 page and move what it holds (axes, figure texts, legends) into `box`
+    (x, y, w, h in page fractions), keeping their layout."""
+    bx, by, bw, bh = box
+    fig.set_size_inches(*A4)
+    for ax in fig.axes:
+        pos = ax.get_position()
+        ax.set_position([bx + pos.x0 * bw, by + pos.y0 * bh, pos.width * bw, pos.height * bh])
+    for t in fig.texts:
+        x, y = t.get_position()
+        t.set_position((bx + x * bw, by + y * bh))
+    for leg in fig.legends:
+        leg.set_bbox_to_anchor((bx, by, bw, bh), transform=fig.transFigure)
+
+
+def _pdf(path, title, sub, sections, figs) -> None:
+    """A4 portrait pages, the sections in the HTML's order, each figure where its section is
+    (a figure too tall for what is left of a page starts the next one), tables set to the
+    page's width. Fonts are embedded as TrueType (every glyph the text uses)."""
     from matplotlib.backends.backend_pdf import PdfPages
 
     plt = _mpl()
-    lines: list[tuple[str, str]] = [("title", title), ("sub", sub)]
-    for head, items in sections:
-        if all(k == "figures" for k, _ in items):
-            continue
-        lines.append(("head", head))
-        for kind, payload in items:
-            if kind == "p":
-                lines += [("text", s) for s in textwrap.wrap(payload, 100)]
-            elif kind == "ul":
-                for x in payload:
-                    w = textwrap.wrap(x, 96)
-                    lines += [("text", "• " + w[0])] + [("text", "  " + s) for s in w[1:]]
+    with plt.rc_context({"pdf.fonttype": 42}), \
+            PdfPages(path, metadata={"CreationDate": None, "ModDate": None, "Title": title,
+                                     "Creator": "auv-replay"}) as pdf:
+        pages = _Pages(pdf, plt)
+        pages.lines(title, "title")
+        pages.lines(sub, "sub")
+        flow = _flow(sections)
+        for n, (kind, payload) in enumerate(flow):
+            if kind == "head":
+                nxt = flow[n + 1] if n + 1 < len(flow) else ("text", "")
+                need = 1.2 if nxt[0] != "figure" else 0.4 + pages.figure_room(figs[nxt[1]][1], figs[nxt[1]][0])
+                if pages.room() < need:  # a heading stays with what follows it
+                    pages.flush()
+                pages.y -= 0.08
+                pages.lines(payload, "head")
+            elif kind == "text":
+                pages.lines(payload, "text")
+            elif kind == "bullet":
+                pages.lines(payload, "text", first="• ", cont="   ")
             elif kind == "table":
-                head_, rows = payload
-                widths = [max(len(str(r[i])) for r in [head_] + rows) for i in range(len(head_))]
-                for r in [head_] + rows:
-                    lines.append(("mono", "  ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w)
-                                                    for i, (c, w) in enumerate(zip(r, widths)))))
-        lines.append(("text", ""))
-    style = {"title": (14, "bold", "sans-serif"), "sub": (8, "normal", "sans-serif"),
-             "head": (11, "bold", "sans-serif"), "text": (8.5, "normal", "sans-serif"),
-             "mono": (7, "normal", "monospace")}
-    step = {"title": 0.032, "sub": 0.022, "head": 0.03, "text": 0.0165, "mono": 0.014}
-    with PdfPages(path, metadata={"CreationDate": None, "ModDate": None, "Title": title,
-                                  "Creator": "auv-replay"}) as pdf:
-        fig, yy = None, 0.0
-        for kind, text in lines:
-            if fig is None or yy < 0.05:
-                if fig is not None:
-                    pdf.savefig(fig)
-                    plt.close(fig)
-                fig, yy = plt.figure(figsize=(8.27, 11.69)), 0.95
-            size, weight, family = style[kind]
-            fig.text(0.07, yy, text, fontsize=size, weight=weight, family=family, va="top")
-            yy -= step[kind]
-        if fig is not None:
-            pdf.savefig(fig)
-            plt.close(fig)
-        for caption, f in figs:
-            # a band below the laid-out figure for its caption: everything moves up, nothing is squeezed
-            w, h = f.get_size_inches()
-            band = 0.7
-            f.set_size_inches(w, h + band)
-            k = h / (h + band)
-            for ax in f.axes:
-                pos = ax.get_position()
-                ax.set_position([pos.x0, 1 - (1 - pos.y0) * k, pos.width, pos.height * k])
-            for leg in f.legends:
-                leg.set_bbox_to_anchor((0, 1 - k, 1, k), transform=f.transFigure)
-            if f._suptitle is not None:
-                f._suptitle.set_y(1 - (1 - f._suptitle.get_position()[1]) * k)
-            f.text(0.04, 0.5 * band / (h + band), "\n".join(textwrap.wrap(caption, 150)), fontsize=7.5, va="center",
-                   color="0.3")
-            pdf.savefig(f)
+                pages.table(*payload)
+            elif kind == "figure":
+                caption, f = figs[payload]
+                pages.figure(f, caption)
+        pages.flush()
 
 
-def write_report(path: Path, kind: str, result, prov: Provenance, df=None, fmt: str | None = None) -> None:
+def write_report(path: Path, kind: str, result, prov: Provenance, df=None, fmt: str | None = None,
+                 trial=None) -> None:
     """Write the report of `kind` ('replay' or 'calibrate') to `path`, as `fmt` ('.html' or
-    '.pdf'; by default the path's suffix)."""
+    '.pdf'; by default the path's suffix); a calibration of a trial of several level pairs
+    gives the `trial` too, and gets a section per phase."""
     plt = _mpl()
     if kind == "replay":
         figs = replay_figures(result)
         title, sub, sections = replay_sections(result, prov)
     else:
-        figs = calibration_figures(result, df)
-        title, sub, sections = calibration_sections(result, prov)
+        figs = calibration_report_figures(result, df, trial)
+        title, sub, sections = calibration_sections(result, prov, trial)
     try:
         if (fmt or Path(path).suffix).lower() == ".pdf":
             _pdf(path, title, sub, sections, figs)
@@ -525,13 +766,13 @@ def write_report(path: Path, kind: str, result, prov: Provenance, df=None, fmt: 
             plt.close(f)
 
 
-def write_report_file(report: str, kind: str, result, log_paths, log_result, command: str) -> None:
+def write_report_file(report: str, kind: str, result, log_paths, log_result, command: str, trial=None) -> None:
     """The report of a command's run, complete under its name or absent."""
     from .io_util import atomic_path
 
     prov = provenance(log_paths, log_result.table, log_result.fmt, command)
     with atomic_path(report) as tmp:
-        write_report(tmp, kind, result, prov, df=log_result.table, fmt=Path(report).suffix)
+        write_report(tmp, kind, result, prov, df=log_result.table, fmt=Path(report).suffix, trial=trial)
 
 
 SPARSE_CELL = 10  # scenarios: a success-map cell with fewer shows its count, not a share

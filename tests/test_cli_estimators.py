@@ -7,7 +7,8 @@ from sim import VehicleParams
 from tests.conftest import run_cli
 
 CAL_KEYS = {"delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
-            "transient_end_s", "a0", "da", "switch_axis_deg", "current", "unmeasured_current_deg_per_cm_s", "warnings"}
+            "transient_end_s", "a0", "da", "switch_axis_deg", "current", "unmeasured_current_deg_per_cm_s", "positions",
+            "warnings"}
 FIT_KEYS = {"params", "param_stderr", "param_log_cov", "scale_fixed_by", "current", "current_ci", "limit_cycle", "nrmse", "warnings"}
 
 
@@ -111,7 +112,7 @@ def test_calibrate_writes_a_report_of_the_trial(tmp_path):
     assert f"{out['switch_axis_deg']:.2f}°" in text and f"{out['transient_end_s']:.1f} s" in text
     assert f"period centroids ({out['cycles']})" in text
     if out["current"] is None:  # the drift line's slope is V_f when no current is taken out
-        assert f"fitted drift, {100 * out['v_f']:.2f} cm/s" in text
+        assert f"fitted drift: V_f = {100 * out['v_f']:.2f} cm/s" in text
     assert hashlib.sha256(trial.read_bytes()).hexdigest() in text
 
 

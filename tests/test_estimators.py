@@ -281,3 +281,31 @@ def test_the_running_median_is_each_windows_own_median():
         for i in range(t.size):
             ref[i] = np.nanmedian(v[(t >= t[i] - 1.5) & (t <= t[i] + 1.5)])
     assert np.array_equal(got, ref, equal_nan=True) and np.isnan(got).any()
+
+
+def test_the_calibration_counts_the_jumped_fixes_and_the_gaps():
+    """1 Hz GPS interpolated to the compass rows, five fixes that jumped 20 m (the triangle an
+    interpolated jump makes) and a 12 s stretch without a position: the calibration says so
+    (before, the jumps were in a note and the gaps nowhere)."""
+    cfg = SensorConfig(gps_rate=1.0, gps_noise_m=0.3)
+    run = simulate(MEDUSA, DirectionLaw(45, 15), duration=600.0, output_rate=20.0)
+    df = as_logged(run, cfg, seed=3)
+    t = df.t.to_numpy()
+    x = df.x.to_numpy().copy()
+    fixes = np.round(t[np.searchsorted(t, [100.0, 180.0, 260.0, 420.0, 500.0])])
+    for tk in fixes:
+        near = np.abs(t - tk) < 1.0
+        x[near] += 20.0 * (1.0 - np.abs(t[near] - tk))
+    gap = (t >= 330.0) & (t < 342.0)
+    x[gap] = np.nan
+    y = df.y.to_numpy().copy()
+    y[gap] = np.nan
+    cal = calibrate(df.assign(x=x, y=y))
+    g = cal.positions()
+    assert g["multipath_jumps"] == 5
+    assert g["interval_s"] == pytest.approx(1.0, abs=0.05)
+    assert g["gaps"] == 1 and g["gap_s"] == pytest.approx(12.0, abs=0.3)
+    assert g["periods_dropped"] in (1, 2)  # a 12 s gap in a 21.7 s period leaves it under 80 % covered
+    line = cal.positions_line()
+    assert "5 jumped by metres" in line and "1 gap(s)" in line
+    assert cal.detail["replaced_t"].size > 0

@@ -83,6 +83,57 @@ def test_each_phase_meets_the_accuracy_target_through_the_real_ingest(truths, tm
     assert text.count("Δψ = ") == 3 and "not calibrated" in text and "constant command a_p = 50" in text
     bad = run_cli("calibrate", path, "--phase", "9")
     assert bad.returncode == 2 and "4 spiral phases" in bad.stderr
+    _the_report_has_a_section_per_phase(path, spirals, tmp_path)
+
+
+def _the_report_has_a_section_per_phase(path, spirals, tmp_path):
+    """Before, the report showed one phase of three, and its spiral figure drew the drift with
+    the current still in it (the legend's 8.01 cm/s against the table's 6.56)."""
+    import re
+
+    report = tmp_path / "trial.html"
+    res = run_cli("calibrate", path, "--report", report)
+    assert res.returncode == 0 and f"wrote {report}" in res.stdout
+    page = report.read_text(encoding="utf-8")
+    parts = re.split(r"<h2>", page)
+    for k, p in enumerate(spirals, start=1):
+        (sec,) = [x for x in parts if x.startswith(f"Phase {k}: a0 = {p['a0']:g}, Δa = {p['da']:g}")]
+        text = " ".join(re.sub(r"<[^>]+>", " ", sec).split())
+        if p["delta_psi_deg"] is None:
+            assert "Not calibrated" in text and sec.count("<svg") == 0
+            continue
+        assert sec.count("<svg") == 2
+        # the figure's numbers are the table's: the title's Δψ, the legend's V_f
+        assert f"Δψ = {p['delta_psi_deg']:.2f}° from the switching axis to the drift less the current" in text
+        assert f"drift less the current: V_f = {100 * p['v_f']:.2f} cm/s" in text
+        assert f"{100 * p['v_f']:.2f} cm/s" in text.split("period T")[0]  # the table's V_f row
+        assert "positions: one every 1.0 s" in text  # 1 Hz GPS behind the track
+
+
+def test_the_spiral_figure_draws_the_drift_the_title_gives(truths):
+    """The solid line of the spiral figure is the drift less the current: its direction from the
+    switching axis is the calibration's Δψ and its length over the centroids' span its V_f."""
+    import matplotlib.pyplot as plt
+
+    from replay.report import calibration_figures
+
+    truth, _ = trial(truths)
+    df = as_logged(truth, SENSORS, seed=4)
+    res = calibrate_trial(df)
+    for r in res.phases:
+        cal = r.calibration
+        if cal is None:
+            continue
+        figs = [f for _, f in calibration_figures(cal, df)]
+        ax = figs[0].axes[0]
+        (line,) = [ln for ln in ax.lines if ln.get_label().startswith("drift less the current")]
+        e, n = line.get_xdata(), line.get_ydata()
+        ct = cal.detail["centroid_t"]
+        course = math.atan2(e[1] - e[0], n[1] - n[0])
+        assert math.remainder(course - cal.axis - cal.delta_psi, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+        assert math.hypot(e[1] - e[0], n[1] - n[0]) / (ct[-1] - ct[0]) == pytest.approx(cal.v_f, rel=1e-9)
+        for f in figs:
+            plt.close(f)
 
 
 def test_the_intervals_cover_the_truth_in_90_percent_of_40_trials(truths):

@@ -320,9 +320,37 @@ def test_a_pdf_report_and_the_same_bytes_on_a_second_run(incident, tmp_path):
         assert "wrote r.pdf" in res.stdout
     data = a.read_bytes()
     assert data.startswith(b"%PDF-") and data.rstrip().endswith(b"%%EOF")
-    assert data.count(b"/Type /Page\n") + data.count(b"/Type /Page ") + data.count(b"/Type /Page>") >= 3
+    assert data.count(b"/Type /Page\n") + data.count(b"/Type /Page ") + data.count(b"/Type /Page>") >= 2
     assert b.read_bytes() == data  # no creation date, nothing that changes between runs
     assert not list(tmp_path.glob("*/.*.part"))
+    _the_pdf_opens_on_the_map_in_one_page_size(a)
+
+
+def _the_pdf_opens_on_the_map_in_one_page_size(path):
+    """Before: page 1 had no picture, the pages mixed A4 portrait with two landscape sizes, the
+    table printed "Δψ≙" (monospace set the combining hat apart) and the SHA-256 ran off the page."""
+    import logging
+
+    pypdf = pytest.importorskip("pypdf")
+    logging.getLogger("pypdf").setLevel(logging.ERROR)
+    pages = pypdf.PdfReader(str(path)).pages
+    assert {(round(float(p.mediabox.width)), round(float(p.mediabox.height))) for p in pages} == {(595, 842)}  # A4
+    first = pages[0].extract_text()
+    assert "after the fault (enlarged)" in first and "the whole log" in first and "Summary" in first
+    assert "Δψ̂" in first and "\ufffd" not in first  # the glyphs are embedded (TrueType), hat and all
+
+
+def test_a_pdf_table_is_set_to_the_page_width():
+    from replay.report import A4, _MARGIN, table_layout
+
+    sha = "da1c2acc4034698f9408cead0c41556ca444954a5b0410165d86b30700d6f477"
+    path = "/data/campaign/2026-06-01/vehicle-b/incident-after-the-storm-with-a-long-name.mcap"
+    width = (A4[0] - 2 * _MARGIN) * 72
+    widths, gap, rows = table_layout(["file", "bytes", "SHA-256"], [[path, "1,742,379", sha]], width)
+    assert sum(widths) + gap * (len(widths) - 1) <= width + 1e-6
+    # nothing is lost in the wrapping: each cell's lines are the cell
+    assert "".join(rows[1][2]) == sha and " ".join(rows[1][0]).replace(" ", "") == path.replace(" ", "")
+    assert len(rows[1][2]) >= 1 and rows[1][1] == ["1,742,379"]
 
 
 @pytest.mark.parametrize("name", ["report.txt", "no_such_dir/report.html"])

@@ -69,9 +69,10 @@ def test_the_readme_block_is_what_a_fresh_clone_prints_cold_warm_and_on_one_thre
         assert same_text_but_last_digits(outs[0], readme_block()), "README block differs beyond the last digits"
     assert outs[1] == outs[0], "warm cache prints other numbers than cold"
     assert outs[2] == outs[0], "one thread prints other numbers than two"
-    # the printed way to open the recording runs from this shell
-    opener = re.search(r"open it with: (\S+) ", outs[0]).group(1)
-    assert (ROOT / opener).exists() or opener == "rerun"
+    # the printed ways to open the recording run from this shell
+    m = re.search(r"open it paused at the fault: (\S+) view \S+; or with (\S+) ", outs[0])
+    for program, bare in ((m.group(1), "auv-replay"), (m.group(2), "rerun")):
+        assert (ROOT / program).exists() or program == bare
 
 
 # --- 2. the model keeps its current; provenance ------------------------------------------

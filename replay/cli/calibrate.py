@@ -94,6 +94,7 @@ def calibration_lines(cal) -> list[str]:
         f"commands a0 = {cal.a0 if cal.a0 is not None else '?'}, Δa = {cal.da if cal.da is not None else '?'}; "
         f"switching axis σ = {math.degrees(cal.axis):.2f}° ± {math.degrees(cal.axis_se):.2f}°" + delay,
         f"window {cal.window[0]:.1f} … {cal.window[1]:.1f} s; switches from the {cal.switch_source}",
+        cal.positions_line(),
     ]
     if cal.current is not None:
         lines.append(f"current {100 * cal.current.n:.2f} N, {100 * cal.current.e:.2f} E cm/s "
@@ -131,7 +132,7 @@ def phase_lines(trial, chosen: int) -> list[str]:
                      f"E {100 * e0:.2f} … {100 * e1:.2f}), {trial.current_source}")
     else:
         lines.append(f"current: {trial.current_source}; V_f and Δψ of every phase include it")
-    return lines + ["(* the phase --json and --report give; choose another with --phase K)"]
+    return lines + ["(* the phase --json gives at its top level; choose another with --phase K; --report has every phase)"]
 
 
 def register(group):
@@ -171,11 +172,11 @@ def run(log_paths, t_from, t_to, axis_deg, phase_k, report, as_json, log_opts) -
         from ..report import write_report_file
         from .common import command_line
 
-        write_report_file(report, "calibrate", cal, log_paths, res, command_line())
+        write_report_file(report, "calibrate", cal, log_paths, res, command_line(), trial=trial)
     if as_json:
         emit_json(calibration_json(cal, trial, k, report))
         return
     lines = phase_lines(trial, k) if trial is not None else calibration_lines(cal)
-    if report is not None and trial is None:
+    if report is not None:
         lines.append(f"wrote {report}")
     click.echo("\n".join(lines))
