@@ -129,7 +129,7 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
 
 
 def _levels_fig():
-    from replay.report import levels_figure
+    from replay.figures import levels_figure
 
     rows = [{"a0": a0, "da": da, "settled": True, "delta_psi_deg": -50.0 - a0 / 10 - da, "v_f": 0.05 + da / 1000,
              "extrapolated": (a0, da) == (50, 20), "qualifies": da == 20}

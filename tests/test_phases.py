@@ -115,7 +115,7 @@ def test_the_spiral_figure_draws_the_drift_the_title_gives(truths):
     switching axis is the calibration's Δψ and its length over the centroids' span its V_f."""
     import matplotlib.pyplot as plt
 
-    from replay.report import calibration_figures
+    from replay.figures import calibration_figures
 
     truth, _ = trial(truths)
     df = as_logged(truth, SENSORS, seed=4)

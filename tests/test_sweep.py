@@ -105,7 +105,7 @@ def test_a_start_bearing_places_every_run_where_the_incident_began(tmp_path):
 
 
 def _map(n, seed=0):
-    from replay.report import success_map
+    from replay.figures import success_map
 
     rng = np.random.default_rng(seed)
     speed = rng.uniform(0.0, 0.1, n)

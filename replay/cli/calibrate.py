@@ -21,7 +21,7 @@ EXAMPLES = (
      "auv-replay calibrate trial.bag --phase 3 --report trial.html"),
 )
 PARTIAL_KEYS = ("delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
-                "transient_end_s", "a0", "da", "switch_axis_deg", "unmeasured_current_deg_per_cm_s")
+                "transient_end_s", "a0", "da", "switch_axis_deg", "unmeasured_current_deg_per_cm_s", "positions")
 
 
 def _options(f):

@@ -109,7 +109,7 @@ def write_csv(output, rows, rec) -> None:
 
 def write_plot(plot, t) -> None:
     from ..io_util import atomic_path
-    from ..report import levels_figure
+    from ..figures import levels_figure
 
     fig = levels_figure(t["rows"], t["rec"], t["tested"], t["checks"])
     with atomic_path(plot) as tmp:

@@ -250,7 +250,7 @@ def run(o) -> None:
     summ.update({"v_f": lc.v_f, "delta_psi_deg": math.degrees(lc.delta_psi), "onboard_dpsi_deg": math.degrees(spec.dpsi),
                  "wall_s": wall, "simulated_s_per_s": n * float(o["duration"]) / wall if wall > 0 else None})
     if o["plot"]:
-        from ..report import success_map
+        from ..figures import success_map
 
         fig = success_map(table, o["map_x"], o["map_y"], lc.v_f if o["map_x"] == "current_speed" else None)
         with atomic_path(o["plot"]) as tmp:
