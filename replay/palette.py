@@ -27,7 +27,8 @@ FAULT = (237, 6, 0)  # red
 TARGET = (231, 0, 111)  # crimson: the target and its arrival radius
 CURRENT = (189, 87, 45)  # brown: the current's arrow (an arrow with its label, not a run)
 GRID = (128, 128, 128, 70)  # faint: under everything
-FIX = (150, 150, 150, 60)  # the logged GPS fixes: faint dots under the logged line (not a smear on white)
+FIX = (135, 135, 135)  # the logged GPS fixes: small grey dots under the logged line; opaque, since the viewer
+# blends a translucent colour as if it were premultiplied, and on a light theme the dots became a dark smear
 
 RUNS = (LOGGED, PREDICTED, OPEN_LOOP, *WHAT_IF)  # the run colours, which must stay apart
 DISTINCT = (*RUNS, FAULT, TARGET)

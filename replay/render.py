@@ -290,7 +290,7 @@ def _path(rec, rr, entity, run, start_ns, placed, target, smooth=False):
     x, y = tab.x.to_numpy(float), tab.y.to_numpy(float)
     ok = np.isfinite(x) & np.isfinite(y)
     if smooth:  # the logged fixes as faint dots, a smoothed line on top
-        rec.log(f"{entity}/fixes", rr.Points2D(_en(x[ok], y[ok]), colors=[FIX_COLOR], radii=[0.045]), static=True)
+        rec.log(f"{entity}/fixes", rr.Points2D(_en(x[ok], y[ok]), colors=[FIX_COLOR], radii=[0.035]), static=True)
         x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
     xy = _en(x[ok], y[ok])
     order = DRAW_ORDER.get(entity.split("/")[1] if "/" in entity else entity, 20.0)
