@@ -54,16 +54,19 @@ def _map_axes(ax):
     ax.set_ylabel("North [m]")
 
 
-def _current_arrow(ax, n, e, se=None):
-    """The current as an arrow in the upper right corner of the axes, scaled to a fifth of the
-    axes' width, with its value in words."""
+def _current_arrow(ax, n, e, x0=0.9):
+    """The current as an arrow in an upper corner of the axes (the right one unless `x0` says
+    otherwise), with its value in words."""
     sp = math.hypot(n, e)
     if sp <= 0:
         return
-    ax.annotate("", xy=(0.9 + 0.08 * e / sp, 0.88 + 0.08 * n / sp), xytext=(0.9, 0.88), xycoords="axes fraction",
+    ax.annotate("", xy=(x0 + 0.08 * e / sp, 0.88 + 0.08 * n / sp), xytext=(x0, 0.88), xycoords="axes fraction",
                 arrowprops={"arrowstyle": "-|>", "color": _rgb(palette.CURRENT), "lw": 2})
-    ax.text(0.9, 0.78, f"current\n{100 * sp:.1f} cm/s\ntoward {math.degrees(math.atan2(e, n)) % 360:.0f}°",
+    ax.text(x0, 0.78, f"current\n{100 * sp:.1f} cm/s\ntoward {math.degrees(math.atan2(e, n)) % 360:.0f}°",
             transform=ax.transAxes, ha="center", va="top", fontsize=8, color="0.25")
+
+
+_ZORDER = {0: 5, 1: 6}  # the logged run (thick) under the predicted one (thin): both seen
 
 
 def _replay_runs(res):
@@ -92,7 +95,7 @@ def _replay_map(res, plt, pre, figs) -> None:
                 x, y = moving_average(t, x, SMOOTH_S), moving_average(t, y, SMOOTH_S)
                 label = f"logged ({SMOOTH_S:g} s moving average)"
             ax.plot(*_thin(y[ok], x[ok]), lw=2.0 if k == 0 else 1.1, color=_rgb(run.color), label=label,
-                    zorder=5 if k == 0 else 3)
+                    zorder=_ZORDER.get(k, 3))
         ang = np.linspace(0, 2 * math.pi, 181)
         ax.plot(te + res.radius_m * np.sin(ang), tn + res.radius_m * np.cos(ang), color=_rgb(palette.TARGET), lw=1,
                 label=f"arrival radius {res.radius_m:g} m")
@@ -136,10 +139,10 @@ def _replay_series(res, plt, pre, figs) -> None:
         t = tab.t.to_numpy(float)
         d = np.hypot(tab.x.to_numpy(float) - tn, tab.y.to_numpy(float) - te)
         lw = 1.8 if k == 0 else 1.0
-        a1.plot(*_thin(t, d), color=_rgb(run.color), lw=lw, label=label, zorder=5 if k == 0 else 3)
+        a1.plot(*_thin(t, d), color=_rgb(run.color), lw=lw, label=label, zorder=_ZORDER.get(k, 3))
         w = t <= head_to
         a2.plot(t[w], _wrapped_line(compass_deg(tab.psi.to_numpy(float)[w])), color=_rgb(run.color), lw=lw,
-                zorder=5 if k == 0 else 3)
+                zorder=_ZORDER.get(k, 3))
     if pre is not None:
         tp, xp, yp, psip = pre[:4]
         a1.plot(*_thin(tp, np.hypot(xp - tn, yp - te)), color=_rgb(res.logged.color), lw=1.2, ls="--",
@@ -215,7 +218,9 @@ def calibration_figures(cal, df) -> list[tuple[str, object]]:
     ax.set_title(f"Δψ = {math.degrees(cal.delta_psi):.2f}° from the switching axis to the drift"
                  + (" less the current" if cur is not None else ""))
     if cur is not None:
-        _current_arrow(ax, cur.n, cur.e)
+        # the corner away from the switching axis's arrow, which starts at the first centroid
+        first_right = cy[0] > np.nanmedian(y[inwin])
+        _current_arrow(ax, cur.n, cur.e, x0=0.1 if first_right else 0.9)
     _map_axes(ax)
     ax.legend(loc="lower left", fontsize=7.5, framealpha=0.9)
     fig.tight_layout()

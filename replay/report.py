@@ -78,7 +78,7 @@ h2{font-size:1.15rem;border-bottom:1px solid #ccc;padding-bottom:.2rem;margin-to
 .sub{color:#555;margin-top:0}table{border-collapse:collapse;margin:.5rem 0;font-variant-numeric:tabular-nums}
 th,td{border-bottom:1px solid #ddd;padding:.25rem .7rem;text-align:right}th:first-child,td:first-child{text-align:left}
 thead th{background:#f3f3f3}figure{margin:1rem 0}figure svg{width:100%;height:auto}figcaption{color:#555;font-size:.9rem}
-.key{font-size:1.3rem;font-weight:600}.warn{color:#8a4b00}code{font-size:.9em;word-break:break-all}
+td{white-space:nowrap}td.long{white-space:normal;word-break:break-all}td.text{white-space:normal}.key{font-size:1.3rem;font-weight:600}.warn{color:#8a4b00}code{font-size:.9em;word-break:break-all}
 @media print{body{margin:0;max-width:none}figure{break-inside:avoid}}"""
 
 
@@ -89,9 +89,16 @@ def _svg(fig) -> str:
     return s[s.index("<svg"):]
 
 
+def _unbroken(text: str) -> int:
+    return max((len(w) for w in text.split()), default=0)
+
+
 def _table(head, rows) -> str:
+    """Numbers keep to one line; a cell of long unbroken text (a path, a SHA-256) breaks anywhere."""
     h = "".join(f"<th>{_esc(str(c))}</th>" for c in head)
-    b = "".join("<tr>" + "".join(f"<td>{_esc(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    b = "".join("<tr>" + "".join(f'<td class="long">{_esc(str(c))}</td>' if _unbroken(str(c)) > 24 else
+                                 f'<td class="text">{_esc(str(c))}</td>' if " " in str(c).strip() and len(str(c)) > 30
+                                 else f"<td>{_esc(str(c))}</td>" for c in r) + "</tr>" for r in rows)
     return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
 
 
@@ -189,7 +196,7 @@ def _phase_row(i, p, r) -> list:
     head = [str(i), f"{p.start:.1f} … {p.end:.1f} s", f"{p.a0:g} / {p.da:g}"]
     c = r.calibration
     if c is None:
-        return head + [f"not calibrated: {r.reason}", "", "", ""]
+        return head + ["not calibrated (its section says why)", "", "", ""]
     j = c.to_json()
     lo, hi = j["delta_psi_ci_deg"]
     return head + [f"{j['delta_psi_deg']:.2f}° ({lo:.2f} … {hi:.2f})",
@@ -214,8 +221,8 @@ def calibration_sections(cal, prov: Provenance, trial=None) -> tuple[str, str, l
             k = number[p.start]
             rows.append(_phase_row(k + 1, p, trial.phases[k]))
         else:
-            what = f"constant command a_p = {p.levels[0]:g} (circles: the current)" if p.kind == "constant" \
-                else "no single-thruster switching law (idle, manual or transit)"
+            what = f"constant a_p = {p.levels[0]:g}: circles, for the current" if p.kind == "constant" \
+                else "no switching law (idle, manual or transit)"
             rows.append(["–", f"{p.start:.1f} … {p.end:.1f} s", "", what, "", "", ""])
     cur = trial.current
     if cur is not None:
