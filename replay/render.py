@@ -139,10 +139,11 @@ def blueprint(res):
     for key, title in SERIES:
         if key in ("u", "v") and no_dvl:
             title += " (not logged: no DVL; predicted only)"
+        y_range = _distance_range(res) if key == "distance" else _y_range(res, key)
         views[key] = rrb.TimeSeriesView(
             origin=f"series/{key}", name=title, time_ranges=[whole],
-            axis_x=rrb.TimeAxis(view_range=span),  # LinkToGlobal drops view_range (0.47 too: ±30 s)
-            axis_y=rrb.ScalarAxis(range=_distance_range(res) if key == "distance" else _y_range(res, key)),
+            axis_x=rrb.TimeAxis(view_range=span),  # linked (LinkToGlobal), they open on ±30 s of the cursor (0.47)
+            axis_y=rrb.ScalarAxis(range=y_range) if y_range else None,  # an empty axis is a dropped chunk
             plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=key == "distance"))
     # yaw rate, surge and sway share a slot (tabs), so every panel is tall enough for the
     # numbers on its axis: Rerun's plots put grid lines at powers of ten only, and label them
