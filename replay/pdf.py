@@ -11,7 +11,7 @@ A4 = (8.27, 11.69)  # inches: every page of a PDF report, the figures' pages inc
 _MARGIN = 0.55  # inches, left and right
 _TOP, _BOTTOM = 0.6, 0.5  # inches
 _STYLE = {"title": (14, "bold"), "sub": (8, "normal"), "head": (11, "bold"), "text": (8.5, "normal"),
-          "caption": (7.5, "normal"), "cell": (7.5, "normal"), "cellhead": (7.5, "bold")}
+          "caption": (7.5, "normal"), "cell": (7.5, "normal")}
 _LEAD = 1.45  # line height, in font sizes
 _FONT = "DejaVu Sans"  # matplotlib's own font: it has every glyph the reports print (Δ, ψ, ±, …, −)
 
