@@ -68,7 +68,8 @@ def test_a_readme_command_runs_as_written(command, workdir):
     if argv[1] == "view":  # it opens the recording the README's replay writes, in a window
         rrd = workdir / argv[2]
         if not rrd.exists():
-            made = subprocess.run([sys.executable, "-m", "replay.cli", "replay", "sample_logs/incident.mcap", "-q"],
+            made = subprocess.run([sys.executable, "-m", "replay.cli", "replay", "sample_logs/incident.mcap", "-q",
+                                   "--vehicle", "medusa"],  # the recording is what matters here, not the fit
                                   cwd=workdir, capture_output=True, text=True, timeout=600)
             assert made.returncode == 0, made.stderr
         screen, display = _virtual_screen()

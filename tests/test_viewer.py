@@ -34,6 +34,7 @@ def _cursor(client):
     return rec.current_timeline, rec.current_time
 
 
+@pytest.mark.slow(5)
 @pytest.mark.skipif(not _software_vulkan(), reason="a headless viewer needs a Vulkan driver (mesa-vulkan-drivers)")
 def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
     """A real viewer (the bundled one, headless) gets the replay over --connect. Before, it
@@ -59,6 +60,7 @@ def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
         client.quit()
 
 
+@pytest.mark.slow(6)
 @pytest.mark.skipif(not _software_vulkan() or not __import__("shutil").which("Xvfb"),
                     reason="needs Xvfb and a Vulkan driver for a native viewer window")
 def test_view_opens_a_recording_paused_where_asked(sample_rrd):
