@@ -71,11 +71,34 @@ def _truth(params, law, state, nu, t0, rate, periods: float, axis: float, bias: 
     t, x, y, mode = (np.asarray(ev[k], float) for k in ("t", "x", "y", "mode"))
     up = np.nonzero(mode > 0)[0]  # to the high command
     up = up[t[up] > t0 + 0.3 * (t[-1] - t0)]  # settled: the last 70 % of the run
-    i, j = int(up[0]), int(up[-1])
+    start, m = _settled_cycle(np.diff(t[up]))
+    up = up[start:]
+    n = (up.size - 1) // m * m  # whole repeating units: a cycle of m switching periods (m = 2: a long
+    i, j = int(up[0]), int(up[n])  # and a short one in turn) is measured from a unit's start to another's
     dx, dy, dt = x[j] - x[i], y[j] - y[i], t[j] - t[i]
     course = math.atan2(dy, dx)
     dpsi = math.remainder(course - axis, 2 * math.pi)
-    return dpsi, math.hypot(dx, dy) / dt, dt / (up.size - 1)
+    return dpsi, math.hypot(dx, dy) / dt, dt / n
+
+
+def _settled_cycle(intervals: np.ndarray, most: int = 6) -> tuple[int, int]:
+    """(first up-switch, m) of the run's settled cycle: the longest tail of the intervals
+    between up-switches that repeats every m switching periods (to 2 % of a period), the
+    smallest m of the longest. A vehicle can take a while to settle (a run of 60 s periods
+    before a 26 s / 34 s pair sets in), and a cycle of two unequal periods measured over an
+    odd number of them puts the truth's drift direction degrees off."""
+    tol = 0.02 * float(np.median(intervals))
+    best = (intervals.size, 1)  # (start of the tail, m); nothing repeats: everything, m = 1
+    for m in range(1, most + 1):
+        if intervals.size <= 3 * m:
+            break
+        same = np.abs(intervals[m:] - intervals[:-m]) < tol
+        k = same.size  # the tail of `same` that holds throughout
+        while k > 0 and same[k - 1]:
+            k -= 1
+        if same.size - k >= 3 * m and k < best[0]:
+            best = (k, m)
+    return (0 if best[0] == intervals.size else best[0]), best[1]
 
 
 def random_trial(seed: int, current_kind: str | None = None) -> Trial:

@@ -93,3 +93,15 @@ def test_a_grazing_re_crossing_is_no_switching_period():
     # a fast half-turn (high command) is short but no blip: kept
     w2, _ = drop_blips(np.array([0.0, 2.0, 12.0, 14.0, 24.0, 26.0, 36.0]), np.array([1, -1, 1, -1, 1, -1, 1.0]))
     assert w2.size == 7
+
+
+def test_the_truth_is_measured_over_whole_units_of_the_settled_cycle():
+    """A vehicle that settles late into a cycle of two unequal switching periods (seen in the
+    suite: 60 s periods, then 25.8 s and 33.8 s in turn). Before, its truth ran from the 30 %
+    mark to the end, across the change and over an odd number of periods."""
+    from sim.trials import _settled_cycle
+
+    pair = [25.8, 33.8] * 10
+    assert _settled_cycle(np.array([59.6, 59.6, 59.6, *pair])) == (3, 2)
+    assert _settled_cycle(np.array([14.9] * 20)) == (0, 1)
+    assert _settled_cycle(np.array([10.0, 30.0, 17.0, 41.0, 5.0, 22.0, 13.0])) == (0, 1)  # nothing repeats
