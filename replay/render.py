@@ -96,9 +96,9 @@ _SERIES_COLUMN = {"u": ("u", 1.0), "v": ("v", 1.0), "r": ("r", 180 / math.pi), "
 
 
 def _y_range(res, key):
-    """A fixed y range, the whole log's values of every run with a margin: an automatic range
-    ends on the extreme values, where Rerun 0.47 leaves the edge's number out (the commands'
-    0 %, say), and follows the odd spike; None (automatic) for the rest."""
+    """A fixed y range for the yaw rate, surge, sway and commands: the whole log's values of
+    every run (0.1 to 99.9 percentiles) with a margin, so an odd spike does not set the scale
+    and the extreme values do not sit on the panel's edge; None (automatic) for the rest."""
     if key not in _SERIES_COLUMN:
         return None
     col, scale = _SERIES_COLUMN[key]
