@@ -60,7 +60,7 @@ def report(rows):
     for r in sorted(ok, key=lambda r: -abs(r["err"]))[:5]:
         t = r["trial"]
         print(f"  seed {r['seed']:3d}: err {r['err']:+6.2f}° (CI ±{math.degrees(r['cal'].delta_psi_ci[1] - r['cal'].delta_psi) :.2f})"
-              f" axis err {r['axis_err']:+.2f}°  {t.rate:g} Hz  a0 {t.a0:g} Δa {t.da:g}  T {t.period:.1f} s  "
+              f" axis err {r['axis_err']:+.2f}°  {t.rate:g} Hz  a0 {t.a0:g} Δa {t.da:g}  T {t.period:.1f} s  lag {t.thrust_lag:.2f} s  "
               f"bias {math.degrees(t.compass_bias):+.1f}°  GPS {t.gps_rate:g} Hz {t.gps_noise:.1f} m  "
               f"current {100 * math.hypot(*t.current):.1f} cm/s{' (circles)' if t.circle_s else ''}")
     for r in unm:

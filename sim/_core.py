@@ -152,8 +152,12 @@ def _record(ev, k, t, s, mode):
 @njit(cache=True)
 def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
             pre_code, pre_lp, fault_t, post_code, post_lp,
-            cmd_t, cmd_ap, cmd_as, zeno_dwell, out, ev, sl):
+            cmd_t, cmd_ap, cmd_as, zeno_dwell, lag, out, ev, sl):
     """Integrate one scenario. ctrl_dt <= 0 selects the continuous switching law.
+
+    lag > 0 (discrete controllers only): the thrusters act on a command `lag` seconds after
+    the controller gives it (a dead time: the drive's latency and spin-up, unmodelled by the
+    controller); the output's a_p, a_s are the commands as given, as a log records them.
 
     Fills out[n_out, 9] (sampled exactly at t0 + k*out_dt), ev[:, 5] (switch events) and
     sl[:, 2] (sliding intervals). Returns (switches, sliding intervals, status).
@@ -197,6 +201,17 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
     quiet = 0
     quick = 0
     last_sw = -1e300
+    delayed = lag > 0.0
+    # the commands given but not yet acting (time they act, a_p, a_s), oldest first
+    q_t = np.empty(64)
+    q_ap = np.empty(64)
+    q_as = np.empty(64)
+    q_head = 0
+    q_n = 0
+    act_p = 0.0
+    act_s = 0.0
+    given_p = np.nan
+    given_s = np.nan
     while True:
         # Fault: from here on the starboard thruster is dead and the emergency law drives a_p.
         if phase == 0 and t >= fault_t - _EPS_T:
@@ -252,6 +267,21 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
             if starboard_dead:
                 as_ = 0.0
             need_eval = False
+            if delayed and (ap != given_p or as_ != given_s):
+                if q_n < 64:
+                    k = (q_head + q_n) % 64
+                    q_t[k] = t + lag
+                    q_ap[k] = ap
+                    q_as[k] = as_
+                    q_n += 1
+                given_p = ap
+                given_s = as_
+        if delayed:
+            while q_n > 0 and q_t[q_head] <= t + _EPS_T:
+                act_p = q_ap[q_head]
+                act_s = q_as[q_head]
+                q_head = (q_head + 1) % 64
+                q_n -= 1
         # Output, sampled exactly on its grid.
         if t >= t0 + k_out * out_dt - _EPS_T:
             out[k_out, 0] = t0 + k_out * out_dt
@@ -273,9 +303,15 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
                 nb = min(nb, cmd_t[0])
             elif cmd_idx + 1 < n_cmd:
                 nb = min(nb, cmd_t[cmd_idx + 1])
+        if delayed and q_n > 0:
+            nb = min(nb, q_t[q_head])
         h = min(dt, nb - t)
-        fp = p[_K] * abs(ap) * ap
-        fs = p[_K] * abs(as_) * as_
+        if delayed:
+            fp = p[_K] * abs(act_p) * act_p
+            fs = p[_K] * abs(act_s) * act_s
+        else:
+            fp = p[_K] * abs(ap) * ap
+            fs = p[_K] * abs(as_) * as_
         F = fp + fs
         tau = p[_L] * (fp - fs)
         _rk4_hot(p, s, c0, s0_, h, F, tau, cn, ce, tmp)
@@ -363,7 +399,7 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
 @njit(cache=True, parallel=True)
 def run_batch(P, S0, T0, n_out, out_dt, dt, ctrl_dt, CUR,
               PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
-              cmd_t, cmd_ap, cmd_as, cmd_off, zeno_dwell, OUT, EV, SL, COUNTS):
+              cmd_t, cmd_ap, cmd_as, cmd_off, zeno_dwell, LAG, OUT, EV, SL, COUNTS):
     """run_one over N scenarios in parallel; scenario i replays cmd[cmd_off[i]:cmd_off[i+1]]."""
     n = P.shape[0]
     for i in prange(n):
@@ -371,7 +407,7 @@ def run_batch(P, S0, T0, n_out, out_dt, dt, ctrl_dt, CUR,
         b = cmd_off[i + 1]
         res = run_one(P[i], S0[i], T0[i], n_out, out_dt, dt, ctrl_dt, CUR[i, 0], CUR[i, 1],
                       PRE_CODE[i], PRE_LP[i], FAULT[i], POST_CODE[i], POST_LP[i],
-                      cmd_t[a:b], cmd_ap[a:b], cmd_as[a:b], zeno_dwell, OUT[i], EV[i], SL[i])
+                      cmd_t[a:b], cmd_ap[a:b], cmd_as[a:b], zeno_dwell, LAG[i], OUT[i], EV[i], SL[i])
         COUNTS[i, 0] = res[0]
         COUNTS[i, 1] = res[1]
         COUNTS[i, 2] = res[2]

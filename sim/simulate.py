@@ -31,6 +31,7 @@ class Scenario:
     nu0: tuple[float, float, float] = (0.0, 0.0, 0.0)
     current: tuple[float, float] = (0.0, 0.0)
     t0: float = 0.0
+    thrust_lag: float = 0.0  # [s] the thrusters act this long after a command (discrete controllers)
 
 
 def _law_parts(law) -> tuple[int, np.ndarray, float, int, np.ndarray, CommandLaw | None]:
@@ -131,6 +132,7 @@ def simulate_batch(
     PRE_LP = np.empty((n, 8))
     POST_LP = np.empty((n, 8))
     FAULT = np.empty(n)
+    LAG = np.zeros(n)
     cmd_t, cmd_ap, cmd_as = [], [], []
     cmd_off = np.zeros(n + 1, dtype=np.int64)
     for i, sc in enumerate(scenarios):
@@ -139,6 +141,7 @@ def simulate_batch(
         S0[i, 3:] = sc.nu0
         T0[i] = sc.t0
         CUR[i] = sc.current
+        LAG[i] = sc.thrust_lag
         PRE_CODE[i], PRE_LP[i], FAULT[i], POST_CODE[i], POST_LP[i], cmds = _law_parts(sc.law)
         if cmds is not None:
             cmd_t.append(cmds.t)
@@ -149,6 +152,8 @@ def simulate_batch(
             cmd_off[i + 1] = cmd_off[i]
     if not np.all(np.isfinite(S0)) or not np.all(np.isfinite(CUR)):
         raise ValueError("start, initial velocity and current must be finite")
+    if not np.all(np.isfinite(LAG)) or np.any(LAG < 0) or (np.any(LAG > 0) and ctrl_dt <= 0):
+        raise ValueError("thrust_lag must be finite and >= 0, and needs a discrete controller (controller_rate)")
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(1)  # noqa: E731
     OUT = np.empty((n, n_out, _core.N_OUT_COLS))
     EV = np.empty((n, max(1, max_events), _core.N_EVENT_COLS))
@@ -161,7 +166,7 @@ def simulate_batch(
     with numba.parallel_chunksize(1):
         _core.run_batch(P, S0, T0, n_out, out_dt, h, ctrl_dt, CUR, PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
                         cat(cmd_t), cat(cmd_ap), cat(cmd_as), cmd_off,
-                        0.5 * h if zeno_dwell is None else float(zeno_dwell), OUT, EV, SL, COUNTS)
+                        0.5 * h if zeno_dwell is None else float(zeno_dwell), LAG, OUT, EV, SL, COUNTS)
     return BatchResult(OUT, EV, COUNTS[:, 0], SL, COUNTS[:, 1], COUNTS[:, 2] != 0)
 
 
@@ -177,6 +182,7 @@ def simulate(
     output_rate: float = 10.0,
     t0: float = 0.0,
     max_events: int | None = None,
+    thrust_lag: float = 0.0,
 ) -> pd.DataFrame:
     """Simulate one run; returns columns t x y psi u v r a_p a_s (NED, SI, psi unwrapped).
 
@@ -185,7 +191,8 @@ def simulate(
     """
     if max_events is None:
         max_events = int(duration / _step(dt, _ctrl_dt(controller_rate))) + 64
-    sc = Scenario(params, law, tuple(map(float, start)), tuple(map(float, nu0)), tuple(map(float, current)), float(t0))
+    sc = Scenario(params, law, tuple(map(float, start)), tuple(map(float, nu0)), tuple(map(float, current)), float(t0),
+                  float(thrust_lag))
     res = simulate_batch([sc], duration, controller_rate, dt, output_rate, max_events=max_events)
     df = res.trajectory(0)
     df.attrs["scenario"] = {
@@ -195,6 +202,7 @@ def simulate(
         "nu0": list(sc.nu0),
         "current": list(sc.current),
         "controller_rate": controller_rate,
+        "thrust_lag": sc.thrust_lag,
         "dt": _step(dt, _ctrl_dt(controller_rate)),
     }
     return df

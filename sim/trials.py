@@ -1,6 +1,7 @@
 """Random calibration trials for checking the estimators beyond the sample vehicle: a random
 vehicle (MEDUSA's parameters scaled), a discrete controller of law (11)/(22) at 5, 10 or
-20 Hz, an optional constant-command phase under a current, a compass with noise and bias,
+20 Hz, an unmodelled thrust lag of 0.05-0.3 s in a third of them, an optional
+constant-command phase under a current, a compass with noise and bias,
 GPS at 1-5 Hz with noise and multipath jumps, and the truth from a long noiseless run of the
 same law from the same state without current.
 
@@ -48,6 +49,7 @@ class Trial:
     truth_vf: float  # [m/s]
     period: float  # [s]
     table: pd.DataFrame = dataclasses.field(repr=False, compare=False)
+    thrust_lag: float = 0.0  # [s] the thrusters act this long after each command (unmodelled)
 
     @property
     def current_measurable(self) -> bool:
@@ -63,10 +65,12 @@ def random_vehicle(rng: np.random.Generator) -> VehicleParams:
                                N_rr=p.N_rr * s(0.5, 2.0))
 
 
-def _truth(params, law, state, nu, t0, rate, periods: float, axis: float, bias: float) -> tuple[float, float, float]:
+def _truth(params, law, state, nu, t0, rate, periods: float, axis: float, bias: float,
+           lag: float = 0.0) -> tuple[float, float, float]:
     """Drift course relative to the commanded axis, V_f and the period from a long noiseless
     run without current: the displacement between up-switches many whole periods apart."""
-    run = simulate(params, law, start=state, nu0=nu, duration=periods, t0=t0, controller_rate=rate, output_rate=5.0)
+    run = simulate(params, law, start=state, nu0=nu, duration=periods, t0=t0, controller_rate=rate, output_rate=5.0,
+                   thrust_lag=lag)
     ev = run.attrs["switch_events"]
     t, x, y, mode = (np.asarray(ev[k], float) for k in ("t", "x", "y", "mode"))
     up = np.nonzero(mode > 0)[0]  # to the high command
@@ -132,24 +136,28 @@ def random_trial(seed: int, current_kind: str | None = None) -> Trial:
     multipath = float(rng.uniform(0.0, 0.02))
     compass_noise = math.radians(rng.uniform(0.5, 2.0))
     n_periods = float(rng.uniform(12, 30))
+    # a thrust lag in a third of the trials, up to 0.3 s; drawn on a stream of its own, so the
+    # rest of each trial is what it was before the lag was added
+    lag_rng = np.random.default_rng(20_000 + seed)
+    lag = float(lag_rng.uniform(0.05, 0.3)) if lag_rng.random() < 1 / 3 else 0.0
     law = DirectionLaw(a0, da, axis - bias)  # the controller's compass reads true + bias
     state, nu, t0 = (0.0, 0.0, float(rng.uniform(0, 2 * math.pi))), (0.0, 0.0, 0.0), 0.0
     parts = []
     if circle_s:
         circ = simulate(params, ConstantLaw(a0), start=state, duration=circle_s, current=cur, controller_rate=rate,
-                        output_rate=20.0)
+                        output_rate=20.0, thrust_lag=lag)
         parts.append(circ)
         last = circ.iloc[-1]
         state, nu, t0 = (last.x, last.y, last.psi), (last.u, last.v, last.r), float(last.t)
     spiral = simulate(params, law, start=state, nu0=nu, duration=n_periods * lc.period, current=cur, t0=t0,
-                      controller_rate=rate, output_rate=20.0)
+                      controller_rate=rate, output_rate=20.0, thrust_lag=lag)
     parts.append(spiral.iloc[1:] if parts else spiral)
     truth = pd.concat(parts, ignore_index=True)
     truth.attrs["switch_events"] = spiral.attrs["switch_events"]
-    dpsi, vf, period = _truth(params, law, state, nu, t0, rate, 60 * lc.period, axis, bias)
+    dpsi, vf, period = _truth(params, law, state, nu, t0, rate, 60 * lc.period, axis, bias, lag)
     table = _as_logged(truth, rng, rate, bias, gps_rate, gps_noise, multipath, compass_noise)
     return Trial(seed, params, a0, da, rate, axis, bias, cur, circle_s, gps_rate, gps_noise, multipath, compass_noise,
-                 dpsi, vf, period, table)
+                 dpsi, vf, period, table, thrust_lag=lag)
 
 
 def _clock(t0: float, t1: float, rate: float, rng) -> np.ndarray:

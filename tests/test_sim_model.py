@@ -241,3 +241,16 @@ def test_idle_openmp_threads_sleep_instead_of_spinning():
     env["OMP_WAIT_POLICY"] = "ACTIVE"  # a user's own choice stands
     assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                           check=True).stdout.strip() == "ACTIVE"
+
+
+def test_a_thrust_lag_is_a_dead_time_between_the_command_and_the_thrust():
+    """From rest under a constant command, a lag of 0.3 s only shifts the motion by 0.3 s (the
+    model is time-invariant); the output's commands are the ones given, on time."""
+    a = simulate(MEDUSA, ConstantLaw(60), duration=20.0, output_rate=10.0, controller_rate=10.0)
+    b = simulate(MEDUSA, ConstantLaw(60), duration=20.0, output_rate=10.0, controller_rate=10.0, thrust_lag=0.3)
+    assert np.all(b.u.to_numpy()[:3] == 0.0) and b.u.iloc[4] > 0.0  # nothing moves before 0.3 s
+    for col in ("x", "y", "psi", "u", "v", "r"):
+        assert np.allclose(b[col].to_numpy()[3:], a[col].to_numpy()[:-3], rtol=1e-9, atol=1e-12), col
+    assert np.array_equal(a.a_p.to_numpy(), b.a_p.to_numpy())
+    with pytest.raises(ValueError, match="discrete controller"):
+        simulate(MEDUSA, ConstantLaw(60), duration=5.0, controller_rate=None, thrust_lag=0.3)
