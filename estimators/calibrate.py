@@ -36,6 +36,7 @@ class NotATrial(TooLittleData):
 TURN_TOLERANCE_DEG = 45.0  # a period of law (11)/(22) is one revolution: 360° give or take this
 MIN_TURN_SHARE = 0.8  # of the periods, at least this share must be such revolutions
 MAX_DPSI_HALF_WIDTH_DEG = 30.0  # a wider 95 % interval is no value to load
+WIDE_DPSI_HALF_WIDTH_DEG = 1.5  # a wider one is said to be wide, with what would narrow it
 
 
 def check_revolutions(t: np.ndarray, psi_u: np.ndarray, up: np.ndarray, source: str) -> None:
@@ -327,6 +328,26 @@ def _standard_errors(vx, vy, fx, fy, cov_xy, current, sigma_se, level):
     return q, se_dpsi, se_v
 
 
+def _wide_interval_note(q, se_dpsi, vx, vy, fx, fy, cov_xy, current, periods: int, period: float) -> str | None:
+    """What a 95 % interval of Δψ wider than ±WIDE_DPSI_HALF_WIDTH_DEG comes from, and what
+    would narrow it: more periods when the drift's scatter dominates (the slope's standard
+    error over n evenly spaced centroids falls as n^-1.5, so n (h / 1.5)^(2/3) periods would
+    do), longer circles when the current's does."""
+    half = math.degrees(q * se_dpsi)
+    if half <= WIDE_DPSI_HALF_WIDTH_DEG:
+        return None
+    speed2 = vx * vx + vy * vy
+    drift_var = (vy**2 * fx.se**2 + vx**2 * fy.se**2 - 2 * vx * vy * cov_xy) / speed2**2
+    cur_var = (vy**2 * current.se_n**2 + vx**2 * current.se_e**2) / speed2**2 if current else 0.0
+    head = f"Δψ's 95 % interval is ±{half:.1f}°"
+    if cur_var > drift_var:
+        return (f"{head}, mostly from the current ({current.turns} turns at a constant command): longer circles "
+                "would narrow it")
+    need = math.ceil(periods * (half / WIDE_DPSI_HALF_WIDTH_DEG) ** (2 / 3))
+    return (f"{head} from the scatter of {periods} period centroids: about {need} periods "
+            f"({need * period / 60:.0f} min of spiral) would bring it near ±{WIDE_DPSI_HALF_WIDTH_DEG:g}°")
+
+
 def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None = None,
               axis: float | None = None, level: float = 0.95, current: Current | None | bool = None) -> Calibration:
     """Δψ, V_f (and their CIs), period and command levels from a spiral run under law (11)/(22).
@@ -374,6 +395,10 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
     sigma, sigma_se, delay = _axis(t, psi_u, sw, first, bounds, axis)
     dpsi = float(wrap(course - sigma))
     q, se_dpsi, se_v = _standard_errors(vx, vy, fx, fy, cov_xy, current, sigma_se, level)
+    wide = _wide_interval_note(q, se_dpsi, vx, vy, fx, fy, cov_xy, current, int(cent.mid.size),
+                               float((bounds[-1] - bounds[0]) / (bounds.size - 1)))
+    if wide:
+        warnings.append(wide)
     if sw.source == "heading":
         warnings.append("switch delay and axis from the yaw-rate response; a logged command would be more exact")
     lv = sw.levels

@@ -309,3 +309,23 @@ def test_the_calibration_counts_the_jumped_fixes_and_the_gaps():
     line = cal.positions_line()
     assert "5 jumped by metres" in line and "1 gap(s)" in line
     assert cal.detail["replaced_t"].size > 0
+
+
+def test_a_wide_interval_says_how_many_periods_would_narrow_it():
+    """A short trial (eight periods, 1 Hz GPS at 1.5 m) gets a wide Δψ interval and a note with
+    the number of periods that would bring it near ±1.5°; a trial of that many periods, with
+    other noise, does (the slope's standard error over n centroids falls as n^-1.5)."""
+    import re
+
+    cfg = SensorConfig(gps_rate=1.0, gps_noise_m=1.5)
+    short = calibrate(as_logged(simulate(MEDUSA, DirectionLaw(45, 15), duration=200.0, output_rate=20.0), cfg, seed=0))
+    half = math.degrees(short.delta_psi_ci[1] - short.delta_psi)
+    (note,) = [w for w in short.warnings if "interval is" in w]
+    assert half > 3.0 and f"±{half:.1f}°" in note
+    n = int(re.search(r"about (\d+) periods", note).group(1))
+    assert n > short.cycles
+    run = simulate(MEDUSA, DirectionLaw(45, 15), duration=short.transient_end + (n + 1.5) * short.period,
+                   output_rate=20.0)
+    long = calibrate(as_logged(run, cfg, seed=10))
+    assert long.cycles >= n
+    assert math.degrees(long.delta_psi_ci[1] - long.delta_psi) <= 1.5 * 1.2
