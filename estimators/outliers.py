@@ -19,7 +19,7 @@ def fix_interval(t: np.ndarray, x: np.ndarray) -> float:
     fixes lie on a straight line in time, so the changes of slope mark the fixes. (Slopes in
     time, not second differences of the rows: rows at jittered times, or at the command
     switches, make a straight line's second differences nonzero, and every row looked like a
-    fix.) A fix between two rows bends the line at both of them: they count once."""
+    fix.) A fix between two rows bends the line at both of them: the pair counts once."""
     ok = np.isfinite(x)
     tt, xx = t[ok], x[ok]
     if tt.size < 5:
@@ -30,8 +30,10 @@ def fix_interval(t: np.ndarray, x: np.ndarray) -> float:
     ends = tt[1:][step]  # the row at the end of each segment
     scale = max(float(np.median(np.abs(slope))), 1e-9)
     at = np.flatnonzero(np.abs(np.diff(slope)) > 1e-6 * scale)
-    # a fix between two rows bends the line at both: one fix is a run of adjacent kinks
-    kinks = ends[:-1][at[np.diff(at, prepend=-2) > 1]]
+    # a fix between two rows bends the line at both: a pair of adjacent kinks is one fix (a
+    # longer run is a track that bends at every row, a position every row)
+    runs = np.split(at, np.flatnonzero(np.diff(at) > 1) + 1) if at.size else []
+    kinks = ends[:-1][np.concatenate([r[:1] if r.size == 2 else r for r in runs])] if at.size else ends[:0]
     if kinks.size < 3:
         return float(np.median(dt))
     return float(np.median(np.diff(kinks)))

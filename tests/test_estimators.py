@@ -329,3 +329,17 @@ def test_a_wide_interval_says_how_many_periods_would_narrow_it():
     long = calibrate(as_logged(run, cfg, seed=10))
     assert long.cycles >= n
     assert math.degrees(long.delta_psi_ci[1] - long.delta_psi) <= 1.5 * 1.2
+
+
+def test_the_fix_interval_of_an_interpolated_track_and_of_a_smooth_one():
+    """Fixes every 1 s interpolated onto jittered 10 Hz rows (a fix between two rows bends
+    the line at both): 1 s. A track that bends at every row (a navigation filter's): its row
+    interval. Before, the first read 0.1 s (second differences of jittered rows are not zero)."""
+    from estimators.outliers import fix_interval
+
+    rng = np.random.default_rng(0)
+    t = np.sort(np.arange(0.0, 300.0, 0.1) + rng.normal(0, 0.003, 3000))
+    tf = np.arange(0.37, 300.0, 1.0)
+    xf = 5.0 * np.sin(tf / 7.0) + rng.normal(0, 0.5, tf.size)
+    assert fix_interval(t, np.interp(t, tf, xf)) == pytest.approx(1.0, abs=0.01)
+    assert fix_interval(t, 5.0 * np.sin(t / 7.0)) == pytest.approx(0.1, abs=0.005)

@@ -3,6 +3,7 @@ level pairs)."""
 from __future__ import annotations
 
 import math
+import time
 
 import click
 
@@ -145,6 +146,20 @@ def register(group):
     return calibrate
 
 
+def _slow_progress():
+    """Progress lines on stderr for a calibration that takes a while (a long log): a stage's
+    line is printed once 2 s have gone by, so a short trial's output stays as it is."""
+    from .common import progress_printer
+
+    say, t0 = progress_printer(), time.perf_counter()
+
+    def progress(msg: str) -> None:
+        if time.perf_counter() - t0 > 2.0:
+            say(msg)
+
+    return progress
+
+
 def run(log_paths, t_from, t_to, axis_deg, phase_k, report, as_json, log_opts) -> None:
     from estimators.calibrate import calibrate as run_calibration
     from estimators.phases import trial_in_window
@@ -152,7 +167,9 @@ def run(log_paths, t_from, t_to, axis_deg, phase_k, report, as_json, log_opts) -
     check_inputs(log_paths)
     if report is not None:
         check_output(report, REPORT_FORMATS, "--report", inputs=log_paths)
+    progress = _slow_progress()
     res = open_log_from(log_paths, **log_opts)
+    progress(f"read {len(res.table):,} rows; finding the spiral phases and calibrating")
     if t_from is not None and t_to is not None and t_to <= t_from:
         raise BadInputError(f"--from {t_from} / --to {t_to}: the window is empty")
     axis = math.radians(axis_deg) if axis_deg is not None else None
@@ -172,6 +189,7 @@ def run(log_paths, t_from, t_to, axis_deg, phase_k, report, as_json, log_opts) -
         from ..report import write_report_file
         from .common import command_line
 
+        progress(f"calibrated; writing the report {report}")
         write_report_file(report, "calibrate", cal, log_paths, res, command_line(), trial=trial)
     if as_json:
         emit_json(calibration_json(cal, trial, k, report))
