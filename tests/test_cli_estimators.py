@@ -121,3 +121,18 @@ def test_calibrate_refuses_a_report_it_cannot_write(tmp_path):
     res = run_cli("calibrate", trial, "--report", tmp_path / "trial.docx")
     assert res.returncode == 2 and "--report" in res.stderr and ".html" in res.stderr and ".pdf" in res.stderr
     assert not (tmp_path / "trial.docx").exists()
+
+
+def test_a_calibration_that_takes_a_while_says_so_on_stderr(monkeypatch, capsys):
+    """A 16 h log takes seconds to read and calibrate: its stages are printed once 2 s have
+    gone by; a short trial's stay silent (its stderr is as it was)."""
+    import replay.cli.calibrate as cal_cli
+
+    # one clock (the time module) for the printer and the gate: their starts, then two stages
+    clock = iter([0.0, 0.0, 1.0, 3.5, 3.5])
+    monkeypatch.setattr(cal_cli.time, "perf_counter", lambda: next(clock))
+    progress = cal_cli._slow_progress()
+    progress("read 576,000 rows; finding the spiral phases and calibrating")  # at 1.0 s: silent
+    progress("calibrated; writing the report r.html")  # at 3.5 s
+    err = capsys.readouterr().err
+    assert "read 576,000 rows" not in err and "calibrated; writing the report r.html" in err
