@@ -34,6 +34,9 @@ def pairs(a0s, das) -> tuple[list[tuple[float, float]], list[tuple[float, float,
     return ok, skipped
 
 
+MAX_LOG_SD = 3.0  # a parameter known to within a factor e^3 = 20 (1 sd) or worse is held in the draws
+
+
 def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: int,
                 log_cov: dict | None = None) -> list[VehicleParams]:
     """`n` parameter sets drawn log-normally about `params` (masses and damping stay positive):
@@ -47,6 +50,13 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
         names = [k for k in log_cov["names"] if k in base]
         C = np.asarray(log_cov["matrix"], float)
         if C.shape == (len(names), len(names)) and np.all(np.isfinite(C)):
+            # a parameter the fit could not identify is held, its row and column out: at its
+            # bound (no standard error: absent from `stderr`, or None there), or with a log
+            # whose standard deviation passes MAX_LOG_SD (its order of magnitude unknown: a
+            # fit's Y_vv of -0.003 ± 10 had a log variance of 1.3e7, and exp of a draw overflowed)
+            keep = [i for i, k in enumerate(names) if (not stderr or stderr.get(k) is not None)
+                    and C[i, i] <= MAX_LOG_SD**2]
+            names, C = [names[i] for i in keep], C[np.ix_(keep, keep)]
             w, V = np.linalg.eigh((C + C.T) / 2)
             L = V * np.sqrt(np.clip(w, 0, None))  # C = L L', positive semidefinite part
             out = []
@@ -109,8 +119,27 @@ def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = 
                     row[q + "_ci"] = [float(lo), float(hi)]
             if good.sum() < len(mine):
                 row["note"] = f"{len(mine) - int(good.sum())} of {len(mine)} draws found no limit cycle"
+            _mark_determined(row)
         rows.append(row)
     return rows
+
+
+MAX_DPSI_HALF_WIDTH_DEG = 30.0  # as calibrate: a wider 95 % interval of Δψ is no value to load
+
+
+def _mark_determined(row: dict) -> None:
+    """`determined`: whether the model's uncertainty leaves a value to act on at this pair. A
+    Δψ interval wider than ±30°, or a V_f interval that reaches 0, does not (a fit that could
+    not identify its damping gave Δψ ±170° and V_f -6 … 7 cm/s): such a row says so and is
+    never recommended."""
+    dci, vci = row.get("delta_psi_deg_ci"), row.get("v_f_ci")
+    if not row["settled"] or dci is None or vci is None:
+        return
+    half = (dci[1] - dci[0]) / 2
+    row["determined"] = bool(half <= MAX_DPSI_HALF_WIDTH_DEG and vci[0] > 0)
+    if not row["determined"]:
+        row["note"] = (f"the model's uncertainty does not determine this pair (Δψ ±{half:.0f}°, V_f from "
+                       f"{100 * vci[0]:.1f} cm/s): fit a trial that ran near it, or a longer one")
 
 
 HULL_TOLERANCE = 2.5  # command points: a pair this close to the tested ones counts as tested
@@ -158,6 +187,8 @@ def recommend(rows: list[dict], current: float, margin: float = 0.2, allow_extra
         r["qualifies"] = bool(r["settled"] and r["margin"] is not None and r["margin"] >= margin)
         if r["qualifies"] and r.get("extrapolated") and not allow_extrapolated:
             continue  # qualifies by the model, but no trial ran near it: not recommended unless asked
+        if r.get("determined") is False:
+            continue  # the model's uncertainty leaves no value to act on there
         if r["qualifies"]:
             if best is None or r["margin"] > best["margin"]:
                 best = r
@@ -209,6 +240,7 @@ def flat_rows(rows: list[dict], with_recommendation: bool) -> list[dict]:
             ci = r.get(q + "_ci")
             f[q + "_lo"], f[q + "_hi"] = (ci if ci else (None, None))
         f["d_max_m"], f["settled"], f["extrapolated"] = r["d_max_m"], r["settled"], r.get("extrapolated")
+        f["determined"] = r.get("determined")
         if with_recommendation:
             f["qualifies"], f["margin"] = r["qualifies"], r["margin"]
         flat.append(f)

@@ -159,3 +159,29 @@ def test_the_levels_plot_marks_the_recommended_tested_extrapolated_and_disagreei
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_a_parameter_the_fit_could_not_bound_is_held_and_a_pair_it_leaves_open_is_undetermined():
+    """A fit of a real-looking trial gave Y_vv -0.003 ± 10 (a log variance of 1.3e7) and X_u at
+    its bound: `levels` died of an overflow in exp. Now those are held in the draws; a pair
+    whose interval is still wider than ±30° is UNDETERMINED, and never recommended."""
+    import numpy as np
+
+    from estimators.levels import MAX_LOG_SD, _mark_determined, draw_params, recommend
+
+    names = ["m_u", "Y_vv", "X_u", "N_r"]
+    cov = {"names": names, "matrix": np.diag([0.01, 1.3e7, 1e-7, 0.02]).tolist()}
+    draws = draw_params(MEDUSA, {"m_u": 5.0, "Y_vv": 10.0, "N_r": 0.5}, 50, 0, cov)  # X_u: no standard error
+    assert all(d.Y_vv == MEDUSA.Y_vv and d.X_u == MEDUSA.X_u for d in draws)  # held
+    assert len({d.m_u for d in draws}) == 50 and len({d.N_r for d in draws}) == 50  # drawn
+    assert MAX_LOG_SD**2 < 1.3e7
+    wide = {"settled": True, "delta_psi_deg": -50.0, "v_f": 0.05, "delta_psi_deg_ci": [-140.0, 40.0],
+            "v_f_ci": [0.01, 0.08]}
+    slow = dict(wide, delta_psi_deg_ci=[-55.0, -45.0], v_f_ci=[-0.02, 0.09])
+    fine = dict(wide, a0=60, da=20, delta_psi_deg_ci=[-55.0, -45.0], v_f_ci=[0.04, 0.06])
+    for r in (wide, slow, fine):
+        _mark_determined(r)
+    assert (wide["determined"], slow["determined"], fine["determined"]) == (False, False, True)
+    rows = [dict(wide, a0=50, da=20), dict(fine)]
+    rec = recommend(rows, current=0.01)
+    assert rec["best"] == {"a0": 60, "da": 20}

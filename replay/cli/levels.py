@@ -126,6 +126,8 @@ def row_line(r, rec) -> str:
     mark = ("  ok" if r["qualifies"] else "  too slow") if rec is not None else ""
     if r.get("extrapolated"):
         mark += "  (extrapolated: no trial near it)"
+    if r.get("determined") is False:
+        mark += f"  UNDETERMINED: {r['note']}"
     return (f"{r['a0']:>5g} {r['da']:>4g}  {r['delta_psi_deg']:>7.2f}{_ci(r, 'delta_psi_deg'):<15}  "
             f"{100 * r['v_f']:>5.2f}{_ci(r, 'v_f', 100, 2):<15}  {r['period_s']:>6.1f}  {r['turn_radius_m']:>5.1f}m  "
             f"{r['excursion_m']:>8.1f}m{mark}")
