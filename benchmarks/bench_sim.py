@@ -14,7 +14,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from sim import MEDUSA, HomingLaw, DirectionLaw, Scenario, limit_cycle, simulate, simulate_batch
+from sim import MEDUSA, HomingLaw, Scenario, limit_cycle, simulate, simulate_batch
 
 
 def rhs(t, s, ap, p=MEDUSA):
