@@ -52,7 +52,7 @@ def _virtual_screen():
     if not shutil.which("Xvfb") or not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"):
         return None, None
     display = f":{random.randrange(400, 900)}"
-    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x400x24", "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(1.0)
     return proc, display

@@ -47,7 +47,9 @@ def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
 
     exe = str(__import__("pathlib").Path(rerun_cli.__file__).parent / "rerun")
     port = _free_port()
-    client = rr.Viewer.spawn(headless=True, port=port, executable_path=exe, extra_args=["--bind", "127.0.0.1"])
+    # a small window: software rendering takes a core from the suite's other worker
+    client = rr.Viewer.spawn(headless=True, port=port, executable_path=exe,
+                             extra_args=["--bind", "127.0.0.1", "--window-size", "640x400"])
     try:
         res = run_cli("replay", SAMPLES / "incident.mcap", "--vehicle", "medusa", "--rrd", tmp_path / "x.rrd",
                       "--connect", f"rerun+http://127.0.0.1:{port}/proxy")
@@ -76,7 +78,7 @@ def test_view_opens_a_recording_paused_where_asked(sample_rrd):
 
     rrd = sample_rrd
     display = f":{_free_port() % 400 + 300}"
-    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "1280x800x24", "-nolisten", "tcp"],
+    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x400x24", "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
