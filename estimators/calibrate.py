@@ -237,9 +237,9 @@ def _drift(t, x, y, bounds, warnings):
     """The period centroids and the straight-line drift through them (multipath jumps out)."""
     n_periods = bounds.size - 1
     x0, y0 = x, y
+    have = np.isfinite(x0) & np.isfinite(y0)
     x, y, jumps = reject_multipath(t, x, y)
-    with np.errstate(invalid="ignore"):
-        replaced = np.isfinite(x0) & np.isfinite(y0) & ((x != x0) | (y != y0))
+    replaced = have & ((x != x0) | (y != y0))
     if jumps:
         warnings.append(f"{jumps} GPS fix(es) jumped by metres from the track (multipath) and were replaced by the "
                         "local median path before averaging")
@@ -250,7 +250,7 @@ def _drift(t, x, y, bounds, warnings):
         warnings.append(f"{n_periods - cent.mid.size} period(s) with less than 80 % position coverage dropped")
     fx, fy = fit_drift(cent.mid, cent.x, cent.y)
     # dropouts: the stretches of the window without a position (beyond the ingest's max gap)
-    missing = ~(np.isfinite(x0) & np.isfinite(y0))
+    missing = ~have
     starts = np.flatnonzero(missing & ~np.concatenate([[False], missing[:-1]]))
     dt = np.diff(t, append=t[-1]) if t.size else t
     data = {"fix_interval_s": fix_interval(t, x0), "multipath_jumps": int(jumps),
@@ -300,6 +300,14 @@ def _axis(t, psi_u, sw, first, bounds, axis):
     return float(axis), 0.0, math.nan
 
 
+def _course_speed_var(vx, vy, var_x, var_y, cov):
+    """The variances of the course and of the speed of a drift (vx, vy) whose components have
+    the variances var_x, var_y and the covariance cov (first order)."""
+    speed = math.hypot(vx, vy)
+    return ((vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov) / speed**4,
+            (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov) / speed**2)
+
+
 def _standard_errors(vx, vy, fx, fy, cov_xy, current, sigma_se, level):
     """(t quantile, se of Δψ, se of V_f): the drift's variance and the current's apart, since
     they have their own degrees of freedom. A current from a few turns has few: its part of
@@ -307,14 +315,9 @@ def _standard_errors(vx, vy, fx, fy, cov_xy, current, sigma_se, level):
     the intervals of a trial whose current came from one short circle phase covered the
     truth too rarely."""
     speed = math.hypot(vx, vy)
-
-    def course_speed_var(var_x, var_y, cov):
-        return ((vy**2 * var_x + vx**2 * var_y - 2 * vx * vy * cov) / speed**4,
-                (vx**2 * var_x + vy**2 * var_y + 2 * vx * vy * cov) / speed**2)
-
     cur_var = (current.se_n**2, current.se_e**2) if current else (0.0, 0.0)
-    var_course, var_speed = course_speed_var(fx.se**2, fy.se**2, cov_xy)
-    cvar_course, cvar_speed = course_speed_var(*cur_var, 0.0)
+    var_course, var_speed = _course_speed_var(vx, vy, fx.se**2, fy.se**2, cov_xy)
+    cvar_course, cvar_speed = _course_speed_var(vx, vy, *cur_var, 0.0)
     q = t_quantile(0.5 + level / 2, max(min(fx.df, fy.df), 1))
     qc = t_quantile(0.5 + level / 2, max(current.df, 1)) if current else q
     se_dpsi = math.sqrt(max(var_course, 0) + sigma_se**2 + (qc / q) ** 2 * max(cvar_course, 0))
@@ -336,9 +339,8 @@ def _wide_interval_note(q, se_dpsi, vx, vy, fx, fy, cov_xy, current, periods: in
     half = math.degrees(q * se_dpsi)
     if half <= WIDE_DPSI_HALF_WIDTH_DEG:
         return None
-    speed2 = vx * vx + vy * vy
-    drift_var = (vy**2 * fx.se**2 + vx**2 * fy.se**2 - 2 * vx * vy * cov_xy) / speed2**2
-    cur_var = (vy**2 * current.se_n**2 + vx**2 * current.se_e**2) / speed2**2 if current else 0.0
+    drift_var = _course_speed_var(vx, vy, fx.se**2, fy.se**2, cov_xy)[0]
+    cur_var = _course_speed_var(vx, vy, current.se_n**2, current.se_e**2, 0.0)[0] if current else 0.0
     head = f"Δψ's 95 % interval is ±{half:.1f}°"
     if cur_var > drift_var:
         return (f"{head}, mostly from the current ({current.turns} turns at a constant command): longer circles "
@@ -395,8 +397,8 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
     sigma, sigma_se, delay = _axis(t, psi_u, sw, first, bounds, axis)
     dpsi = float(wrap(course - sigma))
     q, se_dpsi, se_v = _standard_errors(vx, vy, fx, fy, cov_xy, current, sigma_se, level)
-    wide = _wide_interval_note(q, se_dpsi, vx, vy, fx, fy, cov_xy, current, int(cent.mid.size),
-                               float((bounds[-1] - bounds[0]) / (bounds.size - 1)))
+    period = float((bounds[-1] - bounds[0]) / (bounds.size - 1))
+    wide = _wide_interval_note(q, se_dpsi, vx, vy, fx, fy, cov_xy, current, int(cent.mid.size), period)
     if wide:
         warnings.append(wide)
     if sw.source == "heading":
@@ -406,7 +408,7 @@ def calibrate(df: pd.DataFrame, t_from: float | None = None, t_to: float | None 
         delta_psi=dpsi, delta_psi_ci=(dpsi - q * se_dpsi, dpsi + q * se_dpsi),
         v_f=speed, v_f_ci=(speed - q * se_v, speed + q * se_v),
         v_xf=speed * math.cos(dpsi), v_yf=speed * math.sin(dpsi),
-        period=float((bounds[-1] - bounds[0]) / (bounds.size - 1)),
+        period=period,
         cycles=int(cent.mid.size), transient_end=float(bounds[0]),
         a0=lv.a0 if lv else None, da=lv.da if lv else None,
         axis=float(sigma), axis_se=float(sigma_se), switch_delay=float(delay),

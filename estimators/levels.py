@@ -15,6 +15,8 @@ import numpy as np
 from sim import VehicleParams
 from sim.analysis import limit_cycles
 
+from .calibrate import MAX_DPSI_HALF_WIDTH_DEG  # a wider 95 % interval of Δψ is no value to load
+
 QUANTITIES = ("delta_psi_deg", "v_f", "period_s", "turn_radius_m", "excursion_m")
 
 
@@ -122,9 +124,6 @@ def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = 
             _mark_determined(row)
         rows.append(row)
     return rows
-
-
-MAX_DPSI_HALF_WIDTH_DEG = 30.0  # as calibrate: a wider 95 % interval of Δψ is no value to load
 
 
 def _mark_determined(row: dict) -> None:

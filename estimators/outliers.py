@@ -32,8 +32,8 @@ def fix_interval(t: np.ndarray, x: np.ndarray) -> float:
     at = np.flatnonzero(np.abs(np.diff(slope)) > 1e-6 * scale)
     # a fix between two rows bends the line at both: a pair of adjacent kinks is one fix (a
     # longer run is a track that bends at every row, a position every row)
-    runs = np.split(at, np.flatnonzero(np.diff(at) > 1) + 1) if at.size else []
-    kinks = ends[:-1][np.concatenate([r[:1] if r.size == 2 else r for r in runs])] if at.size else ends[:0]
+    runs = np.split(at, np.flatnonzero(np.diff(at) > 1) + 1)  # no kinks: one empty run
+    kinks = ends[:-1][np.concatenate([r[:1] if r.size == 2 else r for r in runs])]
     if kinks.size < 3:
         return float(np.median(dt))
     return float(np.median(np.diff(kinks)))

@@ -131,12 +131,16 @@ class _Pages:
             self.y -= height
         self.y -= h / 2
 
-    def figure_room(self, fig, caption) -> float:
+    @staticmethod
+    def figure_room(fig, caption) -> float:
         """The least room (inches) `fig` takes with its caption: 60 % of its height at the
         page's width; less room than that and it starts the next page."""
+        return _Pages._room(fig, _Pages._caption_height(caption))
+
+    @staticmethod
+    def _room(fig, cap: float) -> float:
         w, h = fig.get_size_inches()
-        avail_w = A4[0] - 2 * _MARGIN
-        return 0.6 * h * min(1.0, avail_w / w) + self._caption_height(caption)
+        return 0.6 * h * min(1.0, (A4[0] - 2 * _MARGIN) / w) + cap
 
     @staticmethod
     def _caption_height(caption) -> float:
@@ -145,10 +149,9 @@ class _Pages:
 
     def figure(self, fig, caption):
         w, h = fig.get_size_inches()
-        avail_w = A4[0] - 2 * _MARGIN
-        cap = self._caption_height(caption)
-        scale = min(1.0, avail_w / w)
-        if self.fig is not None or self.room() < self.figure_room(fig, caption):
+        cap = self._caption_height(caption)  # the caption is wrapped once here, and once to be set
+        scale = min(1.0, (A4[0] - 2 * _MARGIN) / w)
+        if self.fig is not None or self.room() < self._room(fig, cap):
             self.flush()
         scale = min(scale, (self.room() - cap) / h)
         bw, bh = w * scale, h * scale

@@ -504,13 +504,13 @@ def verify_rrd(tmp, final, problem: str | None = None) -> None:
 
     from .errors import BadInputError
 
-    problem = problem or _rrd_problem(Path(tmp))
+    problem = problem or rrd_problem(Path(tmp))
     if problem:
         why = "; no space left on the device" if shutil.disk_usage(Path(final).parent).free < 1 << 20 else ""
         raise BadInputError(f"--rrd {final}: the recording is incomplete ({problem}){why}; nothing was written")
 
 
-def _rrd_problem(path) -> str | None:
+def rrd_problem(path) -> str | None:
     import shutil
     import subprocess
     import sys

@@ -89,16 +89,20 @@ def _svg(fig) -> str:
     return s[s.index("<svg"):]
 
 
-def _unbroken(text: str) -> int:
-    return max((len(w) for w in text.split()), default=0)
+def _td(cell) -> str:
+    """A table cell: numbers keep to one line; long unbroken text (a path, a SHA-256) breaks
+    anywhere; a phrase wraps at its spaces."""
+    text = str(cell)
+    if max((len(w) for w in text.split()), default=0) > 24:
+        return f'<td class="long">{_esc(text)}</td>'
+    if " " in text.strip() and len(text) > 30:
+        return f'<td class="text">{_esc(text)}</td>'
+    return f"<td>{_esc(text)}</td>"
 
 
 def _table(head, rows) -> str:
-    """Numbers keep to one line; a cell of long unbroken text (a path, a SHA-256) breaks anywhere."""
     h = "".join(f"<th>{_esc(str(c))}</th>" for c in head)
-    b = "".join("<tr>" + "".join(f'<td class="long">{_esc(str(c))}</td>' if _unbroken(str(c)) > 24 else
-                                 f'<td class="text">{_esc(str(c))}</td>' if " " in str(c).strip() and len(str(c)) > 30
-                                 else f"<td>{_esc(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    b = "".join("<tr>" + "".join(_td(c) for c in r) + "</tr>" for r in rows)
     return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
 
 

@@ -44,6 +44,44 @@ START_NS = 1_780_308_000_000_000_000
 ORIGIN = (38.70, -9.20)
 
 
+def free_port() -> int:
+    """A TCP port free on loopback now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def software_vulkan() -> bool:
+    """Whether Mesa's software Vulkan driver is here: the bundled viewer renders with it."""
+    import glob
+
+    return bool(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))
+
+
+@__import__("contextlib").contextmanager
+def virtual_screen(size: str = "640x400"):
+    """An X server of its own (Xvfb) for a program that opens a window: yields its DISPLAY, or
+    None without Xvfb or a software Vulkan driver. The server goes at the end, and with it the
+    windows on it. A small screen: software rendering takes a core from the other worker."""
+    import shutil
+    import time
+
+    if not shutil.which("Xvfb") or not software_vulkan():
+        yield None
+        return
+    display = f":{free_port() % 400 + 300}"
+    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", f"{size}x24", "-nolisten", "tcp"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        yield display
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
 def run_cli(*args, cwd=None, timeout=600):
     """`auv-replay ARGS` as the console entry point runs it, with its stdout, stderr and exit
     code. In this test process (the suite's subprocess per call cost most of its time: an

@@ -7,7 +7,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from tests.conftest import run_cli
+from tests.conftest import free_port, run_cli
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_logs"
 DASK = Path(sys.executable).parent / "dask"
@@ -41,14 +40,6 @@ def campaign(tmp_path_factory):
 def _rows(path):
     df = pd.read_parquet(path)
     return {Path(p).name if "split" not in p else "bags": r for p, r in zip(df.path, df.to_dict("records"))}
-
-
-def _free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @pytest.mark.slow
@@ -111,7 +102,7 @@ def test_a_run_past_its_timeout_is_killed_and_recorded(campaign, tmp_path):
 
 @pytest.mark.slow(70)
 def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(campaign, tmp_path):
-    port = _free_port()
+    port = free_port()
     procs = [subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     addr = f"tcp://127.0.0.1:{port}"

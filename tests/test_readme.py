@@ -42,48 +42,31 @@ def workdir(tmp_path_factory):
     return d
 
 
-def _virtual_screen():
-    """An X server of its own (Xvfb) for a command that opens a window, or None without Xvfb or
-    a software Vulkan driver."""
-    import glob
-    import random
-    import time
-
-    if not shutil.which("Xvfb") or not glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"):
-        return None, None
-    display = f":{random.randrange(400, 900)}"
-    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x400x24", "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(1.0)
-    return proc, display
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("command", COMMANDS)
 def test_a_readme_command_runs_as_written(command, workdir):
+    import contextlib
     import os
 
+    from tests.conftest import virtual_screen
+
     argv = shlex.split(command)
-    env, screen = None, None
-    if argv[1] == "view":  # it opens the recording the README's replay writes, in a window
-        rrd = workdir / argv[2]
-        if not rrd.exists():
-            made = subprocess.run([sys.executable, "-m", "replay.cli", "replay", "sample_logs/incident.mcap", "-q",
-                                   "--vehicle", "medusa"],  # the recording is what matters here, not the fit
-                                  cwd=workdir, capture_output=True, text=True, timeout=600)
-            assert made.returncode == 0, made.stderr
-        screen, display = _virtual_screen()
-        env = {**os.environ, "DISPLAY": display, "WGPU_BACKEND": "vulkan"} if screen else \
-            {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    try:
+    with contextlib.ExitStack() as stack:
+        env, display = None, None
+        if argv[1] == "view":  # it opens the recording the README's replay writes, in a window
+            rrd = workdir / argv[2]
+            if not rrd.exists():
+                made = subprocess.run([sys.executable, "-m", "replay.cli", "replay", "sample_logs/incident.mcap", "-q",
+                                       "--vehicle", "medusa"],  # the recording is what matters here, not the fit
+                                      cwd=workdir, capture_output=True, text=True, timeout=600)
+                assert made.returncode == 0, made.stderr
+            display = stack.enter_context(virtual_screen())
+            env = {**os.environ, "DISPLAY": display, "WGPU_BACKEND": "vulkan"} if display else \
+                {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
         res = subprocess.run([sys.executable, "-m", "replay.cli", *argv[1:]], cwd=workdir, capture_output=True,
                              text=True, timeout=600, env=env)
-    finally:
-        if screen is not None:
-            screen.terminate()  # the viewer's window goes with its screen
-            screen.wait(timeout=10)
     assert "Traceback" not in res.stderr
-    if argv[1] == "view" and screen is None:  # no screen here: refused in one line, as the README says
+    if argv[1] == "view" and display is None:  # no screen here: refused in one line, as the README says
         assert res.returncode == 2 and "no display" in res.stderr, res.stderr
         return
     assert res.returncode == 0, res.stderr

@@ -414,14 +414,13 @@ def test_serve_listens_on_loopback_only_and_stops_on_ctrl_c(tmp_path):
 
 
 def two_free_ports() -> list[int]:
-    import socket
+    from tests.conftest import free_port
 
-    ports = []
-    for _ in range(2):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        ports.append(s.getsockname()[1])
-        s.close()
+    ports = [free_port()]
+    while len(ports) < 2:
+        p = free_port()
+        if p != ports[0]:
+            ports.append(p)
     return ports
 
 

@@ -2,7 +2,7 @@
 virtual screen, both put at the fault and paused over the viewer's control connection."""
 import pytest
 
-from tests.conftest import run_cli
+from tests.conftest import free_port, run_cli, software_vulkan, virtual_screen
 from tests.test_replay import SAMPLES
 
 
@@ -14,20 +14,6 @@ def sample_rrd(tmp_path_factory):
     return rrd
 
 
-def _free_port():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _software_vulkan() -> bool:
-    import glob
-
-    return bool(glob.glob("/usr/share/vulkan/icd.d/lvp_icd*.json"))
-
-
 def _cursor(client):
     state = client.get_state()
     (rec,) = [r for r in state.recordings if r.store_id == state.active_recording]
@@ -35,7 +21,7 @@ def _cursor(client):
 
 
 @pytest.mark.slow(5)
-@pytest.mark.skipif(not _software_vulkan(), reason="a headless viewer needs a Vulkan driver (mesa-vulkan-drivers)")
+@pytest.mark.skipif(not software_vulkan(), reason="a headless viewer needs a Vulkan driver (mesa-vulkan-drivers)")
 def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
     """A real viewer (the bundled one, headless) gets the replay over --connect. Before, it
     followed the data in: its cursor went to the end of the log, 1,140 s after the fault, and a
@@ -46,7 +32,7 @@ def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
     import rerun_cli
 
     exe = str(__import__("pathlib").Path(rerun_cli.__file__).parent / "rerun")
-    port = _free_port()
+    port = free_port()
     # a small window: software rendering takes a core from the suite's other worker
     client = rr.Viewer.spawn(headless=True, port=port, executable_path=exe,
                              extra_args=["--bind", "127.0.0.1", "--window-size", "640x400"])
@@ -63,7 +49,7 @@ def test_a_connected_viewer_opens_paused_at_the_fault(tmp_path):
 
 
 @pytest.mark.slow(6)
-@pytest.mark.skipif(not _software_vulkan() or not __import__("shutil").which("Xvfb"),
+@pytest.mark.skipif(not software_vulkan() or not __import__("shutil").which("Xvfb"),
                     reason="needs Xvfb and a Vulkan driver for a native viewer window")
 def test_view_opens_a_recording_paused_where_asked(sample_rrd):
     """`auv-replay view` on a virtual screen: the native viewer opens the file with its cursor
@@ -76,23 +62,15 @@ def test_view_opens_a_recording_paused_where_asked(sample_rrd):
 
     import rerun as rr
 
-    rrd = sample_rrd
-    display = f":{_free_port() % 400 + 300}"
-    xvfb = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x400x24", "-nolisten", "tcp"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        time.sleep(1.0)
+    with virtual_screen() as display:  # the viewer's window goes with its screen
         env = {**os.environ, "DISPLAY": display, "WGPU_BACKEND": "vulkan"}
-        res = subprocess.run([sys.executable, "-m", "replay.cli", "view", str(rrd), "--at", "30"], env=env,
+        res = subprocess.run([sys.executable, "-m", "replay.cli", "view", str(sample_rrd), "--at", "30"], env=env,
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr
         url = re.search(r"(rerun\+http://127\.0\.0\.1:\d+/proxy)", res.stderr).group(1)
         client = rr.Viewer.connect(url)
         time.sleep(1.0)
         assert _cursor(client) == ("since_fault", 30_000_000_000)
-    finally:
-        xvfb.terminate()  # the viewer's window goes with its screen
-        xvfb.wait(timeout=10)
 
 
 @pytest.mark.parametrize("name,content,message", [

@@ -24,14 +24,14 @@ def register(group):
     def view(rrd: Path, at_s: float):
         """Open a recording in the native viewer, paused at the fault (the viewer plays from the
         log's first second otherwise). Use --serve of replay for a browser, or `rerun --serve-web`."""
-        from ..render import _rrd_problem
+        from ..render import rrd_problem
         from . import viewer
 
         if not rrd.is_file():
             raise BadInputError(f"{rrd}: no such recording (replay writes one: auv-replay replay LOG)")
         if rrd.suffix.lower() != ".rrd":
             raise BadInputError(f"{rrd}: not a Rerun recording (.rrd); replay writes one with --rrd")
-        problem = _rrd_problem(rrd)
+        problem = rrd_problem(rrd)
         if problem:
             raise BadInputError(f"{rrd}: not a whole Rerun recording ({problem}); write it again with replay")
         url = viewer.spawn_viewer("view", f"open it with `{viewer.rerun_command()} {rrd}`")

@@ -163,8 +163,7 @@ def open_at_fault(url: str, rrd: Path | None = None, at_s: float = 0.0) -> None:
         from .common import log
 
         # the recording is written and shown; only the cursor could not be placed
-        log.warning("the viewer at %s did not take the time cursor (%s); it opens "
-                                                "where it chooses", url, exc)
+        log.warning("the viewer at %s did not take the time cursor (%s); it opens where it chooses", url, exc)
 
 
 def _stop(proc) -> None:
