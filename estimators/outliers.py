@@ -8,6 +8,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
+from pandas.api.indexers import BaseIndexer
 
 MIN_JUMP_M = 4.0  # below this a departure is GPS noise or the spiral's own curve
 NOISE_SIGMAS = 6.0
@@ -32,48 +34,30 @@ def fix_interval(t: np.ndarray, x: np.ndarray) -> float:
     at = np.flatnonzero(np.abs(np.diff(slope)) > 1e-6 * scale)
     # a fix between two rows bends the line at both: a pair of adjacent kinks is one fix (a
     # longer run is a track that bends at every row, a position every row)
-    runs = np.split(at, np.flatnonzero(np.diff(at) > 1) + 1)  # no kinks: one empty run
-    kinks = ends[:-1][np.concatenate([r[:1] if r.size == 2 else r for r in runs])]
+    run = np.cumsum(np.diff(at, prepend=at[:1]) > 1)  # which run of adjacent kinks each is in
+    first = np.diff(run, prepend=-1) != 0
+    keep = first | (np.bincount(run)[run] != 2)
+    kinks = ends[:-1][at[keep]]
     if kinks.size < 3:
         return float(np.median(dt))
     return float(np.median(np.diff(kinks)))
 
 
-MEDIAN_BLOCK_CELLS = 1 << 22  # window cells held at once (32 MiB of float64)
+class _Windows(BaseIndexer):
+    """pandas' rolling windows given as row bounds [lo, hi)."""
+
+    def get_window_bounds(self, num_values=0, min_periods=None, center=None, closed=None, step=None):
+        return self.lo, self.hi
 
 
 def _running_median(t: np.ndarray, v: np.ndarray, half: float) -> np.ndarray:
     """The median of the finite values of `v` within ±half of each sample's time (NaN where
-    there are none), a block of rows at a time: each row's window padded with NaN to the
-    longest one, and numpy's nanmedian over the rows (a per-row loop took 8 s for 10 h)."""
-    import warnings
-
-    lo = np.searchsorted(t, t - half, side="left")
-    hi = np.searchsorted(t, t + half, side="right")
-    width = int(np.max(hi - lo)) if t.size else 0
-    out = np.full(v.shape, np.nan)
-    padded = np.r_[v, np.nan]  # index v.size: the padding
-    step = max(1, MEDIAN_BLOCK_CELLS // max(width, 1))
-    offs = np.arange(width)
-    for a in range(0, t.size, step):
-        b = min(a + step, t.size)
-        idx = lo[a:b, None] + offs[None, :]
-        idx = np.where(idx < hi[a:b, None], idx, v.size)
-        win = padded[idx]
-        # rows by their window's length; those of finite values only (nearly all) by
-        # np.median, which partitions; the rest by nanmedian, whose masked sort took 1.8 s of a
-        # 16 h calibrate. The same values either way: the middle one, or the mean of the middle two
-        count = hi[a:b] - lo[a:b]
-        for c in np.unique(count):
-            rows = np.flatnonzero(count == c)
-            w = win[rows, :c]
-            full = np.isfinite(w).all(axis=1)
-            out[a + rows[full]] = np.median(w[full], axis=1)
-            if not full.all():
-                with warnings.catch_warnings():  # a window of no finite value is NaN, as it should be
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    out[a + rows[~full]] = np.nanmedian(w[~full], axis=1)
-    return out
+    there are none): pandas' rolling median (a sorted skip list, rows in and out as the window
+    slides) over each row's window of times. The middle value, or the mean of the middle two,
+    as np.nanmedian gives; numpy's padded windows took 1.3 s of a 16 h calibrate."""
+    lo = np.searchsorted(t, t - half, side="left").astype(np.int64)
+    hi = np.searchsorted(t, t + half, side="right").astype(np.int64)
+    return pd.Series(np.asarray(v, float)).rolling(_Windows(lo=lo, hi=hi), min_periods=1).median().to_numpy()
 
 
 def reject_multipath(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

@@ -212,24 +212,50 @@ def heading_at(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray) -> np
     return np.interp(when, t, psi_unwrapped, left=np.nan, right=np.nan)
 
 
+TREND_BLOCK_CELLS = 1 << 20  # window cells held at once by trend_before (8 MiB of float64 an array)
+
+
 def trend_before(t: np.ndarray, psi_unwrapped: np.ndarray, when: np.ndarray, gap_s: float = 0.4,
-                 span_s: float = 1.5, degree: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                 span_s: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """Heading and turn rate at each instant, extrapolated from the heading's straight-line
-    trend over [when - gap - span, when - gap].
+    trend over [when - gap - span, when - gap] (a least-squares line through the finite
+    headings there, four at least).
 
     The trend ends before the command actually changed (at most gap_s before it was logged),
     so its value at the logged instant is sigma + r * delay exactly: the heading's curvature
-    after the real switch, which would bias a plain reading, never enters."""
+    after the real switch, which would bias a plain reading, never enters.
+
+    Every window at once, in closed form on the centred times and headings (a 16 h trial's
+    16,000 np.polyfit calls took 1.2 s); a block of windows at a time, each padded to the
+    longest."""
+    when = np.asarray(when, float)
     psi = np.full(when.shape, np.nan)
     rate = np.full(when.shape, np.nan)
     lo = np.searchsorted(t, when - gap_s - span_s, side="left")
     hi = np.searchsorted(t, when - gap_s, side="right")
-    for k, w in enumerate(when):
-        tt, pp = t[lo[k]:hi[k]] - w, psi_unwrapped[lo[k]:hi[k]]
-        ok = np.isfinite(pp)
-        if np.count_nonzero(ok) >= degree + 3:
-            coef = np.polyfit(tt[ok], pp[ok], degree)
-            psi[k], rate[k] = coef[-1], coef[-2]
+    width = int(np.max(hi - lo, initial=0))
+    if width < 4:
+        return psi, rate
+    t_pad, p_pad = np.r_[t, np.nan], np.r_[psi_unwrapped, np.nan]  # index t.size: the padding
+    offs = np.arange(width)
+    step = max(1, TREND_BLOCK_CELLS // width)
+    for a in range(0, when.size, step):
+        b = min(a + step, when.size)
+        idx = lo[a:b, None] + offs[None, :]
+        idx = np.where(idx < hi[a:b, None], idx, t.size)
+        tt, pp = t_pad[idx] - when[a:b, None], p_pad[idx]
+        ok = np.isfinite(pp) & np.isfinite(tt)
+        n = ok.sum(axis=1)
+        nn = np.maximum(n, 1)[:, None]
+        t_mean = np.where(ok, tt, 0.0).sum(axis=1, keepdims=True) / nn
+        p_mean = np.where(ok, pp, 0.0).sum(axis=1, keepdims=True) / nn
+        dt = np.where(ok, tt - t_mean, 0.0)
+        dp = np.where(ok, pp - p_mean, 0.0)
+        sxx = (dt * dt).sum(axis=1)
+        good = (n >= 4) & (sxx > 0)
+        slope = (dt * dp).sum(axis=1) / np.where(good, sxx, 1.0)
+        rate[a:b][good] = slope[good]
+        psi[a:b][good] = (p_mean[:, 0] - slope * t_mean[:, 0])[good]
     return psi, rate
 
 
@@ -321,6 +347,24 @@ def controller_tick(times: np.ndarray) -> float | None:
 
 
 AXIS_BLOCK = 256  # switches a block in axis_from_ticks (8 MiB of float64 for its 4,001 points)
+AXIS_GRID = 4001  # points of sigma's likelihood, over the switches' whole span
+AXIS_COARSE = 10  # every tenth of them first, to find where the posterior lives
+AXIS_CUT = 50.0  # log-likelihood below the maximum whose points weigh nothing (exp(-50) = 2e-22)
+
+
+def _axis_loglik(lo: np.ndarray, hi: np.ndarray, grid: np.ndarray, s: float) -> np.ndarray:
+    """The sum over switches of log P(sigma in [lo, hi], blurred by s) at each grid point, a
+    block of switches at a time (a 16 h trial's 8,000 switches held 1 GB at once); each
+    block's rows are added to the sum so far in their order, the order numpy's sum over all
+    rows at once takes, so a point's figure is the same to the bit whatever the blocks."""
+    from .smoothing import normal_cdf
+
+    loglik = np.zeros(grid.size)
+    for a in range(0, lo.size, AXIS_BLOCK):
+        p = (normal_cdf((hi[a:a + AXIS_BLOCK, None] - grid[None, :]) / s)
+             - normal_cdf((lo[a:a + AXIS_BLOCK, None] - grid[None, :]) / s))
+        loglik = np.sum(np.vstack([loglik[None, :], np.log(np.maximum(p, 1e-300))]), axis=0)
+    return loglik
 
 
 def axis_from_ticks(psi_up: np.ndarray, rate_up: np.ndarray, psi_dn: np.ndarray, rate_dn: np.ndarray, tick: float,
@@ -334,8 +378,6 @@ def axis_from_ticks(psi_up: np.ndarray, rate_up: np.ndarray, psi_dn: np.ndarray,
     sigma far below r tick; when it locks onto one phase, sigma keeps the width r tick /
     sqrt(12) it honestly has. The two-equation solve for one mean delay (`solve_switch_delay`)
     is ill-conditioned when the two turn rates are close (small da): 9° off at 5 Hz, da 10."""
-    from .smoothing import normal_cdf
-
     h = np.r_[psi_up, wrap(psi_dn - math.pi)]
     r = np.r_[rate_up, rate_dn]
     ok = np.isfinite(h) & np.isfinite(r)
@@ -346,16 +388,18 @@ def axis_from_ticks(psi_up: np.ndarray, rate_up: np.ndarray, psi_dn: np.ndarray,
     lo, hi = h - np.maximum(w, 0.0), h - np.minimum(w, 0.0)
     mid = float(np.median(0.5 * (lo + hi)))
     span = float(np.max(np.abs(w))) + 6.0 * noise + 6.0 * float(np.std(0.5 * (lo + hi)))
-    grid = np.linspace(mid - span, mid + span, 4001)
+    grid = np.linspace(mid - span, mid + span, AXIS_GRID)
     s = max(noise, 1e-4)
-    # a block of switches at a time (a 16 h trial's 8,000 switches held 1 GB at once); each
-    # block's rows are added to the sum so far in their order, the order numpy's sum over all
-    # rows at once takes, so the figures are the same to the bit
-    loglik = np.zeros(grid.size)
-    for a in range(0, h.size, AXIS_BLOCK):
-        p = (normal_cdf((hi[a:a + AXIS_BLOCK, None] - grid[None, :]) / s)
-             - normal_cdf((lo[a:a + AXIS_BLOCK, None] - grid[None, :]) / s))
-        loglik = np.sum(np.vstack([loglik[None, :], np.log(np.maximum(p, 1e-300))]), axis=0)
+    # the likelihood is log-concave (each switch's is a uniform blurred by a normal), so the
+    # coarse grid's points above its maximum less AXIS_CUT, one coarse step wider on each
+    # side, hold every fine point the posterior can weigh by more than exp(-AXIS_CUT); the
+    # fine grid is evaluated there only (a 16 h trial's 8,000 switches x 4,001 points took 0.9 s)
+    coarse = _axis_loglik(lo, hi, grid[::AXIS_COARSE], s)
+    near = np.flatnonzero(coarse > coarse.max() - AXIS_CUT)
+    a = max(int(near[0]) - 1, 0) * AXIS_COARSE
+    b = min((int(near[-1]) + 1) * AXIS_COARSE, grid.size - 1)
+    grid = grid[a:b + 1]
+    loglik = _axis_loglik(lo, hi, grid, s)
     post = np.exp(loglik - loglik.max())
     post /= post.sum()
     mean = float(np.sum(post * grid))

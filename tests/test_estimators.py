@@ -220,9 +220,10 @@ def test_the_commands_start_without_scipy_stats_or_signal():
 
 
 def test_the_axis_likelihood_over_many_switches_is_the_one_sum_in_bounded_memory():
-    """axis_from_ticks adds the switches' log-likelihoods a block at a time: the same bits as
-    the whole matrix summed at once (the reference below), and a 16 h trial's 8,000 switches
-    no longer hold a gigabyte (8,000 x 4,001 points, several arrays of them)."""
+    """axis_from_ticks adds the switches' log-likelihoods a block at a time, and on the fine
+    grid only where a coarse pass finds the posterior: the figures of the whole matrix over
+    the whole grid (the reference below) to 1e-12, and a 16 h trial's 8,000 switches no
+    longer hold a gigabyte (8,000 x 4,001 points, several arrays of them)."""
     import math
     import tracemalloc
 
@@ -249,8 +250,9 @@ def test_the_axis_likelihood_over_many_switches_is_the_one_sum_in_bounded_memory
     post = np.exp(loglik - loglik.max())
     post /= post.sum()
     mean = float(np.sum(post * grid))
-    assert sigma == float(wrap(mean))
-    assert sd == math.sqrt(max(float(np.sum(post * (grid - mean) ** 2)), 0.0))
+    assert math.isclose(sigma, float(wrap(mean)), rel_tol=1e-12, abs_tol=1e-15)
+    assert math.isclose(sd, math.sqrt(max(float(np.sum(post * (grid - mean) ** 2)), 0.0)), rel_tol=1e-9)
+    assert post.max() < 0.5  # the posterior spans many grid points: the cut is tested, not one point
     assert abs(sigma - 0.3) < 5 * sd + 1e-3  # and it finds the axis the switches were drawn around
     big = 8000
     rate = rng.choice([-1.0, 1.0], big) * 0.3

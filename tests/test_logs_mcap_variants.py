@@ -231,3 +231,62 @@ def test_the_mission_log_writers_origin_is_read_back(tmp_path):
     assert df.attrs["origin"] == {"lat": 38.70, "lon": -9.20} and df.attrs["frame_fit"] is None
     assert df.attrs["metadata"]["note"] == "field trial"
     assert abs(df.x.iloc[0] - 60.0) < 1e-6 and abs(df.y.iloc[0] + 30.0) < 1e-6
+
+
+# --- the messages found from the chunks' message indexes (issue 24) ---------------------
+
+def _message_index_entries(buf: bytes) -> list[int]:
+    """Byte offsets in the file of every MessageIndex entry (log time, then offset)."""
+    out, off = [], 8
+    while off + 9 <= len(buf):
+        op, length = buf[off], struct.unpack_from("<Q", buf, off + 1)[0]
+        if op == 0x02:  # footer
+            break
+        if op == 0x07:
+            nbytes = struct.unpack_from("<I", buf, off + 9 + 2)[0]
+            out += [off + 9 + 6 + 16 * k for k in range(nbytes // 16)]
+        off += 9 + length
+    return out
+
+
+def _reads_without_numba(path) -> tuple[int, bool]:
+    import subprocess
+    import sys
+
+    code = (f"import sys; from replay.logs import read_log; n = len(read_log({str(path)!r})); "
+            "print(n, 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    return int(out[0]), out[1] == "False"
+
+
+def test_messages_are_found_from_their_index_and_an_index_that_disagrees_is_not_believed(tmp_path):
+    """An intact file of mcap's Writer is read from its message indexes, without numba's
+    import (its compiled record walk cost a 16 h calibrate 0.9 s and 100 MiB). An index whose
+    entry points at another message (a log time that disagrees), a byte off (no message
+    record there) or at a message listed twice (so one is left out) is not believed: those
+    chunks are walked, and every message is still read, the same as from the intact file."""
+    path = tmp_path / "ok.mcap"
+    n = spec_mcap(path, n=300, chunk_size=4096)
+    intact = read_log(path)
+    assert len(intact) == n and np.allclose(intact.x, 0.5 * np.arange(n))
+    assert _reads_without_numba(path) == (n, True)
+    raw = path.read_bytes()
+    entries = _message_index_entries(raw)
+    assert len(entries) == n  # one entry a message: the walk below reads the real file's layout
+    a, b = entries[40], entries[41]  # two messages of one chunk's index
+    t_a, o_a = struct.unpack_from("<QQ", raw, a)
+    t_b, o_b = struct.unpack_from("<QQ", raw, b)
+    damaged = {
+        "another message": [(a, t_a, o_b)],
+        "a byte off": [(a, t_a, o_a + 1)],
+        "listed twice": [(b, t_a, o_a)],
+    }
+    for name, edits in damaged.items():
+        buf = bytearray(raw)
+        for at, t, o in edits:
+            struct.pack_into("<QQ", buf, at, t, o)
+        p = tmp_path / f"{name.replace(' ', '_')}.mcap"
+        p.write_bytes(bytes(buf))
+        df = read_log(p)
+        assert len(df) == n and np.array_equal(df.x.to_numpy(), intact.x.to_numpy()), name
+        assert _reads_without_numba(p) == (n, False), name  # the walk read that chunk

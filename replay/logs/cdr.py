@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import struct
 
-import numba
 import numpy as np
-from numba import njit
 
 ENCAPSULATION_LE = b"\x00\x01\x00\x00"
 
@@ -68,6 +66,7 @@ def encode_float64(value: float) -> bytes:
 
 ODOM_FIELDS = ("px", "py", "pz", "qx", "qy", "qz", "qw")
 TWIST_FIELDS = ("vx", "vy", "vz", "wx", "wy", "wz")
+ODOM_USED = {"px", "py", "qx", "qy", "qz", "qw", "vx", "vy", "wz"}  # what the Odometry adapter reads (each field is a pass)
 
 
 def _u32(buf: np.ndarray, off: int) -> int:
@@ -124,33 +123,68 @@ def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[s
     if head is None:
         return None
 
-    def col(off: int, dtype: str = "<f8") -> np.ndarray:
-        return gather(buf, offsets + off, np.dtype(dtype).itemsize).view(dtype).ravel()
-
     out = _stamps(head)
     for i, name in enumerate(ODOM_FIELDS):
-        out[name] = col(layout["pose"] + 8 * i)
+        if name in ODOM_USED:
+            out[name] = head.get(layout["pose"] + 8 * i, "<f8")
     for i, name in enumerate(TWIST_FIELDS):
-        out[name] = col(layout["twist"] + 8 * i)
-    out["cov_vx"] = col(layout["twist"] + 8 * 6)
-    out["cov_wz"] = col(layout["twist"] + 8 * (6 + 35))
+        if name in ODOM_USED:
+            out[name] = head.get(layout["twist"] + 8 * i, "<f8")
+    out["cov_vx"] = head.get(layout["twist"] + 8 * 6, "<f8")
+    out["cov_wz"] = head.get(layout["twist"] + 8 * (6 + 35), "<f8")
     return out
 
 
-def _same_head(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
-    """The first 16 bytes of each message (encapsulation, stamp, frame_id length), or None
-    unless all share the little-endian encapsulation and the frame_id length (one layout)."""
-    head = gather(buf, offsets, 16)
-    if not (np.all(head[:, 0:4] == head[0, 0:4]) and np.all(head[:, 12:16] == head[0, 12:16])):
+class Fields:
+    """Values of a fixed type at a fixed offset from each message's start, for many messages
+    in one byte buffer: numpy's index into a view of the buffer as that type, one view per
+    residue of the offsets modulo 8 (messages lie at any byte). A field costs a few ns a
+    message; the messages' bytes are never copied (a compiled byte copy needed numba's
+    import, 0.3 s and 100 MiB at every start, and ran at 35 ns a value)."""
+
+    def __init__(self, buf: np.ndarray, offsets: np.ndarray):
+        self.buf = buf
+        self.offsets = np.asarray(offsets, dtype=np.int64)
+        self.lo = int(self.offsets.min()) if self.offsets.size else 0
+        self.hi = int(self.offsets.max()) if self.offsets.size else 0
+        res = self.offsets % 8
+        groups = [(r, np.flatnonzero(res == r)) for r in range(8)]
+        self.groups = [(r, i, self.offsets[i]) for r, i in groups if i.size]
+
+    def get(self, off: int, dtype: str) -> np.ndarray:
+        """The field at `off` of every message (IndexError if one does not lie inside)."""
+        dt = np.dtype(dtype)
+        k = dt.itemsize
+        if self.offsets.size and (self.lo + off < 0 or self.hi + off + k > self.buf.size):
+            raise IndexError("a field lies outside the chunk")
+        if k == 1:
+            return self.buf[self.offsets + off].view(dt)
+        out = np.empty(self.offsets.size, dt)
+        for r, i, o in self.groups:
+            s = (r + off) % k
+            view = self.buf[s:s + (self.buf.size - s) // k * k].view(dt)
+            out[i] = view[(o + (off - s)) // k]
+        return out
+
+
+ENCAPSULATION_U32 = int.from_bytes(ENCAPSULATION_LE, "little")
+
+
+def _same_head(buf: np.ndarray, offsets: np.ndarray) -> Fields | None:
+    """The messages' fields, or None unless all share the little-endian encapsulation and the
+    frame_id length of the first (one layout)."""
+    head = Fields(buf, offsets)
+    enc = head.get(0, "<u4")
+    if int(enc[0]) & 0xFFFF != ENCAPSULATION_U32 & 0xFFFF or not np.all(enc == enc[0]):
         return None
-    if head[0, 0] != 0 or head[0, 1] != 1:
+    flen = head.get(12, "<u4")
+    if not np.all(flen == flen[0]):
         return None
     return head
 
 
-def _stamps(head: np.ndarray) -> dict[str, np.ndarray]:
-    return {"stamp_sec": head[:, 4:8].copy().view("<i4").ravel().astype(np.int64),
-            "stamp_nsec": head[:, 8:12].copy().view("<u4").ravel().astype(np.int64)}
+def _stamps(head: Fields) -> dict[str, np.ndarray]:
+    return {"stamp_sec": head.get(4, "<i4").astype(np.int64), "stamp_nsec": head.get(8, "<u4").astype(np.int64)}
 
 
 def navsatfix_layout(msg: np.ndarray) -> dict[str, int] | None:
@@ -178,9 +212,9 @@ def decode_navsatfix(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[
     if head is None:
         return None
     out = _stamps(head)
-    out["status"] = gather(buf, offsets + layout["status"], 1).view("<i1").ravel().astype(np.float64)
-    out["lat"] = gather(buf, offsets + layout["lat"], 8).view("<f8").ravel()
-    out["lon"] = gather(buf, offsets + layout["lat"] + 8, 8).view("<f8").ravel()
+    out["status"] = head.get(layout["status"], "<i1").astype(np.float64)
+    out["lat"] = head.get(layout["lat"], "<f8")
+    out["lon"] = head.get(layout["lat"] + 8, "<f8")
     return out
 
 
@@ -188,69 +222,7 @@ def decode_float64(buf: np.ndarray, offsets: np.ndarray, length: int) -> np.ndar
     """The values of std_msgs/Float64 messages (4 bytes of encapsulation, then the double)."""
     if length != 12:
         return None
-    enc = gather(buf, offsets, 4)
-    if not np.all(enc == np.frombuffer(ENCAPSULATION_LE, np.uint8)):
+    msgs = Fields(buf, offsets)
+    if not np.all(msgs.get(0, "<u4") == ENCAPSULATION_U32):
         return None
-    return gather(buf, offsets + 4, 8).view("<f8").ravel()
-
-
-@njit(cache=True)
-def walk_records(buf, start, end):
-    """Records of an MCAP chunk's record region buf[start:end].
-
-    Returns (opcode, body offset, body length, channel id, log time) arrays; channel id and log
-    time are only meaningful for Message records (opcode 5). Stops at the first record that
-    does not fit, and returns its offset as the last value (== end when all records fit).
-    """
-    n_max = (end - start) // 9 + 1
-    ops = np.empty(n_max, np.uint8)
-    offs = np.empty(n_max, np.int64)
-    lens = np.empty(n_max, np.int64)
-    chans = np.empty(n_max, np.int64)
-    times = np.empty(n_max, np.int64)
-    k = 0
-    pos = start
-    while pos + 9 <= end:
-        op = buf[pos]
-        length = np.int64(0)
-        for i in range(8):
-            length |= np.int64(buf[pos + 1 + i]) << (8 * i)
-        if length < 0 or pos + 9 + length > end:
-            break
-        body = pos + 9
-        ch = np.int64(-1)
-        lt = np.int64(0)
-        if op == 5:
-            if length < 22:
-                break
-            ch = np.int64(buf[body]) | (np.int64(buf[body + 1]) << 8)
-            for i in range(8):
-                lt |= np.int64(buf[body + 6 + i]) << (8 * i)
-        ops[k] = op
-        offs[k] = body
-        lens[k] = length
-        chans[k] = ch
-        times[k] = lt
-        k += 1
-        pos = body + length
-    return ops[:k], offs[:k], lens[:k], chans[:k], times[:k], pos
-
-
-def gather(buf: np.ndarray, offsets: np.ndarray, length: int) -> np.ndarray:
-    """(n, length) block of equal-length byte strings starting at offsets (IndexError if one
-    does not lie inside `buf`). A compiled copy: numpy's 2-D fancy index built an index
-    array 8x the size of the bytes and cost a quarter of an Odometry log's ingest."""
-    offsets = np.asarray(offsets, dtype=np.int64)
-    if offsets.size and (int(offsets.min()) < 0 or int(offsets.max()) + length > buf.size):
-        raise IndexError("a field lies outside the chunk")
-    return _gather(buf, offsets, length)
-
-
-@numba.njit(cache=True, nogil=True)
-def _gather(buf, offsets, length):
-    out = np.empty((offsets.size, length), np.uint8)
-    for i in range(offsets.size):
-        o = offsets[i]
-        for j in range(length):
-            out[i, j] = buf[o + j]
-    return out
+    return msgs.get(4, "<f8")

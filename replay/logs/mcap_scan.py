@@ -38,6 +38,7 @@ class ChunkRef:
     counts: dict[int, int] = field(default_factory=dict)
     times: dict[int, tuple[int, int]] = field(default_factory=dict)
     truncated: bool = False
+    index: dict[int, tuple[int, int]] = field(default_factory=dict)  # channel -> (file offset, count) of its index entries
 
 
 @dataclass
@@ -237,6 +238,7 @@ def _index_record(chunk: ChunkRef, buf, off: int, end: int) -> None:
         chunk.channels = set()
     chunk.channels.add(ch)
     chunk.counts[ch] = n
+    chunk.index[ch] = (off + 9 + 6, n)
     if n:
         chunk.times[ch] = (lo, hi)
 
@@ -368,3 +370,119 @@ def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> tuple[np.ndarray | None
         rec.details.append(f"dropped chunk at byte {ref.offset}: {type(exc).__name__}: {exc}")
         return None, False
     return np.frombuffer(data, dtype=np.uint8), False
+
+
+GAP_RECORDS_MAX = 4096  # records between indexed messages walked in Python, at most
+
+
+@dataclass
+class Listing:
+    """A chunk's messages as its message indexes list them (record offsets in order, their
+    channels and log times), not yet checked against the chunk's bytes (`check_listings`)."""
+
+    offs: np.ndarray
+    chans: np.ndarray
+    times: np.ndarray
+    channels: set[int]
+
+
+def index_listing(buf, ref: ChunkRef, size: int) -> Listing | None:
+    """The listing of an inflated chunk of `size` bytes from its message indexes, or None when
+    they cannot stand for it: a channel without an index, an offset past the chunk."""
+    if ref.truncated or ref.channels is None or set(ref.index) != ref.channels:
+        return None
+    parts = [(ch, np.frombuffer(buf, "<u8", count=2 * n, offset=at)) for ch, (at, n) in sorted(ref.index.items())]
+    entries = np.concatenate([e for _, e in parts]) if parts else np.zeros(0, np.uint64)
+    offs = entries[1::2]
+    if offs.size and int(offs.max()) > size - 9 - 22:
+        return None
+    offs = offs.astype(np.int64)
+    order = np.argsort(offs, kind="stable")
+    chans = np.concatenate([np.full(e.size // 2, ch, np.int64) for ch, e in parts] or [np.zeros(0, np.int64)])
+    return Listing(offs[order], chans[order], entries[0::2][order].view(np.int64), set(ref.index))
+
+
+def check_listings(data: np.ndarray, bases: list[int], sizes: list[int], listings: list[Listing]):
+    """Whether the chunks at `bases` in `data` hold what their listings say: at each listed
+    offset a message record of that channel and log time, the records in order without
+    overlap, and between them only whole records of other kinds (schemas, channels), so that
+    the indexes left out no message. Returns each listing's record lengths and the other
+    records (opcode, body offset, body length, offsets in `data`), or None.
+
+    One pass of numpy over a whole group of chunks: a compiled walk of the records would
+    need numba (0.3 s of import, 0.5 s of set-up and 100 MiB at every start), and per-chunk
+    checks cost more in calls than in bytes."""
+    from .cdr import Fields
+
+    offs = np.concatenate([lst.offs + b for lst, b in zip(listings, bases)])
+    ends_of_chunk = np.concatenate([np.full(lst.offs.size, b + n, np.int64) for lst, b, n in
+                                    zip(listings, bases, sizes)])
+    f = Fields(data, offs)
+    lens = f.get(1, "<u8")
+    if offs.size and (not np.all(f.get(0, "u1") == OP_MESSAGE) or np.any(lens < 22)
+                      or np.any(lens > (ends_of_chunk - 9 - offs).astype(np.uint64))):
+        return None
+    lens = lens.astype(np.int64)
+    if not np.array_equal(f.get(9, "<u2"), np.concatenate([lst.chans for lst in listings])) \
+            or not np.array_equal(f.get(15, "<u8").view(np.int64), np.concatenate([lst.times for lst in listings])):
+        return None
+    ends = offs + 9 + lens
+    if np.any(ends[:-1] > offs[1:]):  # overlap (a chunk's records end inside it: none crosses to the next)
+        return None
+    # the gaps: from each chunk's start, or the record before, to each record; from each
+    # chunk's last record, or its start, to its end
+    counts = np.array([lst.offs.size for lst in listings])
+    first = np.cumsum(counts) - counts
+    prev_end = np.r_[0, ends[:-1]]
+    prev_end[first[counts > 0]] = np.asarray(bases)[counts > 0]
+    last_end = np.where(counts > 0, ends[np.maximum(first + counts - 1, 0)] if ends.size else 0, bases)
+    starts = np.r_[prev_end, last_end]
+    stops = np.r_[offs, np.asarray(bases) + np.asarray(sizes)]
+    gaps = _gap_records(data, starts, stops)
+    if gaps is None:
+        return None
+    return np.split(lens, np.cumsum(counts)[:-1]), gaps
+
+
+def chunk_record_list(buf, ref: ChunkRef, data: np.ndarray, salvaged: bool):
+    """(opcode, body offset, body length, channel id, log time) of each record of an inflated
+    chunk, as `record_walk.walk_records` gives them: from the chunk's message indexes where
+    they account for every byte of it, else by the compiled walk (numba, loaded then)."""
+    listing = None if salvaged else index_listing(buf, ref, data.size)
+    checked = None if listing is None else check_listings(data, [0], [data.size], [listing])
+    if checked is None:
+        return walk_chunk(data)
+    (lens,), (g_ops, g_offs, g_lens) = checked
+    at = np.argsort(np.r_[listing.offs + 9, g_offs], kind="stable")
+    return (np.r_[np.full(lens.size, OP_MESSAGE, np.uint8), g_ops][at], np.r_[listing.offs + 9, g_offs][at],
+            np.r_[lens, g_lens][at], np.r_[listing.chans, np.full(g_ops.size, -1, np.int64)][at],
+            np.r_[listing.times, np.zeros(g_ops.size, np.int64)][at])
+
+
+def walk_chunk(data: np.ndarray):
+    """The records of a chunk by the compiled walk (numba, loaded on first use)."""
+    from .record_walk import walk_records
+
+    return walk_records(data, 0, data.size)[:5]
+
+
+def _gap_records(data: np.ndarray, starts: np.ndarray, stops: np.ndarray):
+    """The records filling each [start, stop) between indexed messages (opcode, body offset,
+    body length), or None if one is a message (the index left it out) or does not end
+    exactly at the next message."""
+    ops, offs, lens = [], [], []
+    raw = data.data if data.size else b""
+    for a, b in zip(starts[starts < stops].tolist(), stops[starts < stops].tolist()):
+        pos = a
+        while pos < b:
+            if pos + 9 > b or len(ops) >= GAP_RECORDS_MAX:
+                return None
+            op = int(data[pos])
+            length = struct.unpack_from("<Q", raw, pos + 1)[0]
+            if op == OP_MESSAGE or pos + 9 + length > b:
+                return None
+            ops.append(op)
+            offs.append(pos + 9)
+            lens.append(length)
+            pos += 9 + length
+    return np.array(ops, np.uint8), np.array(offs, np.int64), np.array(lens, np.int64)

@@ -22,7 +22,8 @@ from .adapters import ADAPTERS, Float64Adapter, NavSatFixAdapter, OdometryAdapte
 from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .table import Recovery, Stream
 
-from .mcap_scan import OP_CHANNEL, OP_MESSAGE, OP_SCHEMA, _chunk_records, _register, scan
+from .mcap_scan import (OP_CHANNEL, OP_MESSAGE, OP_SCHEMA, Listing, _chunk_records, _register, check_listings,
+                        chunk_record_list, index_listing, scan, walk_chunk)
 
 class McapLog:
     """An open MCAP file: topics, metadata, and decoding of chosen topics."""
@@ -68,7 +69,7 @@ class McapLog:
             data, salvaged = _chunk_records(self.buf, ref, Recovery())
             if data is None:
                 continue
-            ops, offs, lens, chans, times, _ = cdr.walk_records(data, 0, data.size)
+            ops, offs, lens, chans, times = chunk_record_list(self.buf, ref, data, salvaged)
             for op, o, n in zip(ops, offs, lens):
                 if op in (OP_SCHEMA, OP_CHANNEL):
                     _register(self.scan, int(op), data[o:o + n])
@@ -158,7 +159,7 @@ class McapLog:
         self._bad: dict[int, int] = {}
         self.how: dict[str, dict[str, int]] = {}  # topic -> messages per decoding path
         n_read = 0
-        # Inflated chunks are decoded in groups of about GROUP_BYTES (1 MiB): one decode per channel
+        # Inflated chunks are decoded in groups of about GROUP_BYTES (4 MiB): one decode per channel
         # per group instead of per chunk (a 16 h log has 1,900 chunks of 40 KB, and the
         # per-call overhead was half its ingest), while memory still holds only one group.
         group: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -171,6 +172,7 @@ class McapLog:
                 return
             big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
             base = np.cumsum([0] + [g[0].size for g in group[:-1]])
+            group = _resolve_listings(group, big, base, chan_ids)
             for ch in chans:
                 parts = [(t[c == ch], o[c == ch] + b, n[c == ch]) for (_, o, n, c, t), b in zip(group, base)]
                 times = np.concatenate([p[0] for p in parts])
@@ -192,14 +194,18 @@ class McapLog:
             self._release(ref.data_off, ref.data_len)
             if data is None:
                 continue
-            ops, offs, lens, ch_arr, times, stop = cdr.walk_records(data, 0, data.size)
-            keep = (ops == OP_MESSAGE) & np.isin(ch_arr, chan_ids)
-            if salvaged:
-                rec.salvaged_messages += int(np.count_nonzero(keep))
-            if keep.any():
+            listing = None if salvaged else index_listing(self.buf, ref, data.size)
+            if listing is not None:  # checked against the bytes with the rest of its group
+                entry, has = (data, listing), True  # it holds a wanted channel (above)
+            else:
+                entry = _walked(data, chan_ids)
+                has = entry[1].size > 0
+                if salvaged:
+                    rec.salvaged_messages += int(entry[1].size)
+            if has:
                 if group and group_bytes + data.size > GROUP_BYTES:
                     flush()  # before, so a large chunk goes alone, uncopied (it is a view of the file)
-                group.append((data, offs[keep], lens[keep], ch_arr[keep], times[keep]))
+                group.append(entry)
                 group_bytes += data.size
             del data
         flush()
@@ -347,7 +353,39 @@ def inflate_messages(codec: str, data, offs, lens):
     return buf, np.asarray(new_offs, np.int64), np.asarray(new_lens, np.int64), keep
 
 
-GROUP_BYTES = 1 << 20  # chunks decoded together: most of the per-call saving, a bounded extra
+def _walked(data: np.ndarray, chan_ids: np.ndarray):
+    """A chunk's messages of the wanted channels, by the compiled walk: (data, body offsets,
+    lengths, channels, log times)."""
+    ops, offs, lens, ch_arr, times = walk_chunk(data)
+    keep = (ops == OP_MESSAGE) & np.isin(ch_arr, chan_ids)
+    return data, offs[keep], lens[keep], ch_arr[keep], times[keep]
+
+
+def _resolve_listings(group: list, big: np.ndarray, base: np.ndarray, chan_ids: np.ndarray) -> list:
+    """The group's chunks listed by their indexes, checked against the group's bytes at once
+    (`check_listings`) and then taken as (data, body offsets, lengths, channels, log times);
+    if one disagrees, the listed chunks are walked instead."""
+    at = [i for i, g in enumerate(group) if isinstance(g[1], Listing)]
+    if not at:
+        return group
+    wanted = set(chan_ids.tolist())
+    checked = check_listings(big, [int(base[i]) for i in at], [group[i][0].size for i in at], [group[i][1] for i in at])
+    out = list(group)
+    for k, i in enumerate(at):
+        data, lst = group[i]
+        if checked is None:
+            out[i] = _walked(data, chan_ids)
+            continue
+        lens = checked[0][k]
+        if lst.channels <= wanted:
+            out[i] = (data, lst.offs + 9, lens, lst.chans, lst.times)
+            continue
+        keep = np.isin(lst.chans, chan_ids)
+        out[i] = (data, lst.offs[keep] + 9, lens[keep], lst.chans[keep], lst.times[keep])
+    return out
+
+
+GROUP_BYTES = 4 << 20  # chunks decoded together: most of the per-call saving, a bounded extra
 
 
 def _json_or_text(value):
