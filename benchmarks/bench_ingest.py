@@ -216,10 +216,17 @@ def case_csv(d: Path, args) -> None:
         df["time"] = pd.to_datetime(df["time"], format="ISO8601")
         return df
 
-    _, t_peer = _best(peer, reps=2)
-    _, t_ours = _best(lambda: read_log(path), reps=2)
-    print(f"field CSV ({path.stat().st_size / 1e6:.0f} MB, {rows:,} rows): ours {t_ours:.2f} s, pandas read_csv + "
-          f"to_datetime {t_peer:.2f} s: {t_ours / t_peer:.2f}x pandas' time (goal at most 1.3x)")
+    # in turns, five of each: this VM's speed drifts by 30 % within a minute
+    read_log(path)
+    peer()
+    t_peer, t_ours = [], []
+    for _ in range(5):
+        t_peer.append(_best(peer, reps=1)[1])
+        t_ours.append(_best(lambda: read_log(path), reps=1)[1])
+    ratios = sorted(o / p for o, p in zip(t_ours, t_peer))
+    print(f"field CSV ({path.stat().st_size / 1e6:.0f} MB, {rows:,} rows): ours {min(t_ours):.2f} s, pandas read_csv + "
+          f"to_datetime {min(t_peer):.2f} s (best of 5 in turns): {min(t_ours) / min(t_peer):.2f}x pandas' time; "
+          f"each turn's ratio {ratios[0]:.2f} … {ratios[-1]:.2f}, median {ratios[2]:.2f} (goal at most 1.3x)")
 
 
 def case_calibrate(d: Path, args) -> None:

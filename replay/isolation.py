@@ -30,7 +30,7 @@ PRELOAD = ["numpy", "pandas", "scipy.optimize", "scipy.special", "numba", "pyarr
            "pymavlink.dialects.v10.ardupilotmega", "pynmea2", "pyulog", "rosbags.rosbag1.reader",
            "rosbags.rosbag2", "rosbags.typesys", "multiprocessing.synchronize",
            "replay.cli.child", "replay.batch", "replay.logs", "replay.logs.csvlog", "replay.logs.mcaplog",
-           "replay.logs.rosbag2", "replay.logs.ros1", "replay.logs.mavlink", "replay.logs.ulog", "replay.logs.nmea",
+           "replay.logs.rosbag2", "replay.logs.record_walk", "replay.logs.ros1", "replay.logs.mavlink", "replay.logs.ulog", "replay.logs.nmea",
            "replay.model_file", "replay.targets", "estimators.calibrate", "estimators.phases", "estimators.fit",
            "replay.pipeline", "replay.render", "replay.report", "replay.figures", "replay.pdf"]
 _context = None

@@ -328,3 +328,25 @@ def test_info_says_how_each_ros1_topic_was_decoded(medusa_bags):
     res = open_log([medusa_bags[0]])
     decoded = {t.name: t.decoded for t in res.topics if t.read}
     assert decoded and set(decoded.values()) == {"fixed layout (numpy)"}
+
+
+@pytest.mark.parametrize("where", [0, (1 << 19) - 3, (1 << 24) - 5, (1 << 24) + (1 << 19) - 1])
+def test_the_longest_line_is_bounded_exactly_wherever_it_lies(tmp_path, where):
+    """The shape check finds a newline in each aligned half-MiB slice by memchr (a numpy pass
+    over every byte took 0.1 s of a 153 MB file) and measures exactly only where one has
+    none: a line one byte over the limit is refused and one byte under it read, at the start,
+    at a slice's edge and across the 16 MiB read blocks."""
+    from replay.errors import BadInputError
+    from replay.logs.csvlog import MAX_LINE_BYTES, _check_shape
+
+    row = b"1,2\n"
+    for length, refused in ((MAX_LINE_BYTES + 1, True), (MAX_LINE_BYTES, False)):
+        head = b"t,x\n" + row * (where // len(row))
+        body = head + b"9" * length + b"\n" + row * ((17 << 20) // len(row))
+        p = tmp_path / f"l{length}.csv"
+        p.write_bytes(body)
+        if refused:
+            with pytest.raises(BadInputError, match="a line is longer"):
+                _check_shape(p, "x.csv")
+        else:
+            _check_shape(p, "x.csv")

@@ -109,6 +109,7 @@ def match_columns(columns: list[str], overrides: dict[str, str], label: str) -> 
 MAX_HEADER_BYTES = 65536
 MAX_COLUMNS = 1000
 MAX_LINE_BYTES = 1 << 20
+NEWLINE_SLICE = 1 << 19  # half the longest line: a longer line holds a whole aligned slice (memchr finds none)
 
 
 def _check_shape(path: Path, label: str) -> None:
@@ -135,6 +136,10 @@ def _check_shape(path: Path, label: str) -> None:
                 block = f.read(1 << 24)
                 if not block:
                     break
+                if all(block.find(b"\n", a, a + NEWLINE_SLICE) >= 0 for a in range(0, len(block), NEWLINE_SLICE)):
+                    # a newline in every aligned slice: no line reaches 2 slices (< MAX_LINE_BYTES)
+                    carry = len(block) - block.rfind(b"\n") - 1
+                    continue
                 idx = np.flatnonzero(np.frombuffer(block, dtype=np.uint8) == 10)
                 if idx.size:
                     longest = carry + int(idx[0])
@@ -199,9 +204,9 @@ def _read_arrow(path: Path, sep: str) -> pd.DataFrame | None:
             arr = col.cast(pa.timestamp("ns", tz="UTC")) if typ.tz is None else col.cast(pa.timestamp("ns", tz=typ.tz))
             cols[name] = pd.Series(arr.to_pandas(), copy=False)
         elif pa.types.is_integer(typ) or pa.types.is_floating(typ):
-            cols[name] = pd.Series(col.to_numpy(zero_copy_only=False).astype(float, copy=False))
+            cols[name] = pd.Series(col.to_numpy(zero_copy_only=False).astype(float, copy=False), copy=False)
         elif pa.types.is_null(typ):
-            cols[name] = pd.Series(np.full(len(col), np.nan))
+            cols[name] = pd.Series(np.full(len(col), np.nan), copy=False)
         elif pa.types.is_string(typ) or pa.types.is_large_string(typ):
             cols[name] = pd.Series(col.to_pandas(), dtype=object).str.strip()
         else:  # booleans, dates, times: as text, as pandas' reader would give them
@@ -210,6 +215,8 @@ def _read_arrow(path: Path, sep: str) -> pd.DataFrame | None:
 
 
 def _numeric(s: pd.Series) -> np.ndarray:
+    if s.dtype == np.float64:
+        return s.to_numpy()
     return pd.to_numeric(s, errors="coerce").to_numpy(dtype=float)
 
 
@@ -379,10 +386,15 @@ def _times_and_values(df, cols, units, overrides, label, warnings):
     ok_t = np.isfinite(t_ns) & (np.abs(t_ns) < 9.2e18)  # beyond int64 ns is no time at all
     if not np.all(ok_t):
         warnings.append(f"{label}: {int(np.count_nonzero(~ok_t))} row(s) with no readable time dropped")
-    frame = {role: _numeric(df[c])[ok_t] for role, c in cols.items() if role != "t"}
+    every = bool(np.all(ok_t))
+    frame = {}
     for role, c in cols.items():
         if role == "t":
             continue
+        v = _numeric(df[c])
+        frame[role] = v if every else v[ok_t]
+        if df[c].dtype.kind in "fiub":
+            continue  # numbers already: nothing was read as missing
         bad = int(np.count_nonzero(~np.isfinite(frame[role]) & df[c][ok_t].notna().to_numpy()))
         if bad:
             warnings.append(f"{label}: column {c!r}: {bad} non-numeric value(s) read as missing")
@@ -418,8 +430,10 @@ def read_csv(path: Path, overrides: Overrides):
         if role in cols:
             out.add(side, "command", (role,), {role: _commands(frame[role], cols[role], units.get(role), overrides,
                                                                label, warnings)})
-    values = np.column_stack([v for v in frame.values()]) if frame else np.zeros((t_ns.size, 0))
-    empty_rows = int(np.count_nonzero(~np.any(np.isfinite(values), axis=1))) if values.size else 0
+    has_value = np.zeros(t_ns.size, bool)
+    for v in frame.values():
+        has_value |= np.isfinite(v)
+    empty_rows = int(np.count_nonzero(~has_value)) if frame and t_ns.size else 0
     if empty_rows:
         warnings.append(f"{label}: {empty_rows} row(s) with a time but no value dropped")
     topics = [TopicInfo(c, f"csv column ({role})", int(np.count_nonzero(np.isfinite(frame[role]))) if role in frame

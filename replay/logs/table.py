@@ -194,23 +194,35 @@ def clean_times(t_ns: np.ndarray, data: dict[str, np.ndarray]) -> tuple[np.ndarr
     return t_ns[keep], {k: v[keep] for k, v in data.items()}, unsorted + dup, empty
 
 
-def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
+def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float,
+                      memo: dict | None = None) -> np.ndarray:
+    """v at the instants t_dst, linear between its samples, NaN across a gap longer than
+    max_gap_ns and outside its span. `memo` keeps the gap mask of a clock all of whose values
+    are finite, for the next column on that clock (GPS latitude and longitude)."""
     ok = np.isfinite(v)
-    t_src, v = t_src[ok], v[ok]
+    every = bool(ok.all())
+    if not every:
+        t_src, v = t_src[ok], v[ok]
     if t_src.size == 0:
         return np.full(t_dst.size, np.nan)
     if t_src.size == 1:
         out = np.full(t_dst.size, np.nan)
         out[np.abs(t_dst - t_src[0]) <= max_gap_ns] = v[0]
         return out
-    ts = (t_src - t_src[0]).astype(np.float64)
-    td = (t_dst - t_src[0]).astype(np.float64)
+    key = ("interp", id(t_src)) if every and memo is not None else None
+    if key is not None and key in memo:
+        ts, td, bad = memo[key]
+    else:
+        ts = (t_src - t_src[0]).astype(np.float64)
+        td = (t_dst - t_src[0]).astype(np.float64)
+        i = np.clip(np.searchsorted(ts, td, side="right"), 1, ts.size - 1)
+        gap = ts[i] - ts[i - 1]
+        near = np.minimum(np.abs(td - ts[i - 1]), np.abs(td - ts[i]))
+        bad = (gap > max_gap_ns) & (near > 0)
+        bad |= (td < ts[0]) | (td > ts[-1])
+        if key is not None:
+            memo[key] = (ts, td, bad)
     out = np.interp(td, ts, v)
-    i = np.clip(np.searchsorted(ts, td, side="right"), 1, ts.size - 1)
-    gap = ts[i] - ts[i - 1]
-    near = np.minimum(np.abs(td - ts[i - 1]), np.abs(td - ts[i]))
-    bad = (gap > max_gap_ns) & (near > 0)
-    bad |= (td < ts[0]) | (td > ts[-1])
     out[bad] = np.nan
     return out
 
@@ -256,15 +268,27 @@ def _with_switch_instants(t_base: np.ndarray, streams: dict[str, Stream]) -> np.
     return np.insert(t_base, np.searchsorted(t_base, add), add) if add.size else t_base
 
 
-def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float) -> np.ndarray:
+def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns: float,
+                 memo: dict | None = None) -> np.ndarray:
+    """The last value of v at or before each instant of t_dst, held for max_gap_ns at most
+    (NaN beyond). `memo` as in `_interp_with_gaps` (port and starboard commands)."""
     ok = np.isfinite(v)
-    t_src, v = t_src[ok], v[ok]
+    every = bool(ok.all())
+    if not every:
+        t_src, v = t_src[ok], v[ok]
     out = np.full(t_dst.size, np.nan)
     if t_src.size == 0:
         return out
-    i = np.searchsorted(t_src, t_dst, side="right") - 1
-    valid = (i >= 0) & (t_dst - t_src[np.clip(i, 0, None)] <= max_gap_ns)
-    out[valid] = v[i[valid]]
+    key = ("held", id(t_src)) if every and memo is not None else None
+    if key is not None and key in memo:
+        i, valid = memo[key]
+    else:
+        i = np.searchsorted(t_src, t_dst, side="right") - 1
+        valid = (i >= 0) & (t_dst - t_src[np.clip(i, 0, None)] <= max_gap_ns)
+        i = i[valid]
+        if key is not None:
+            memo[key] = (i, valid)
+    out[valid] = v[i]
     return out
 
 
@@ -293,6 +317,8 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
     t_base = _with_switch_instants(t_base, streams)
     max_gap_ns = max_gap_s * 1e9
     cols: dict[str, np.ndarray] = {}
+    memo: dict = {}  # per clock, for the columns that share it (its arrays stay alive in `kept`)
+    kept = []
     for name in list(streams):
         st = streams.pop(name)  # consumed: each stream goes once its column is built
         v = st.data[name]
@@ -303,15 +329,14 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
         if st.t_ns.size == t_base.size and (st.t_ns is t_base or np.array_equal(st.t_ns, t_base)):
             cols[name] = v  # the timeline is this stream's own clock: its values, as they are
         elif name in HELD:
-            cols[name] = _held_values(st.t_ns, v, t_base, max_gap_ns)
+            cols[name] = _held_values(st.t_ns, v, t_base, max_gap_ns, memo)
         else:
-            cols[name] = _interp_with_gaps(st.t_ns, v, t_base, max_gap_ns)
+            cols[name] = _interp_with_gaps(st.t_ns, v, t_base, max_gap_ns, memo)
+        kept.append(st.t_ns)  # an id in `memo` is never a later array's
     start = int(t_base[0])
-    df = pd.DataFrame({"t": (t_base - start) / 1e9})
-    for name in CANONICAL_COLUMNS[1:]:
-        if name in cols:
-            df[name] = cols[name]
-    return df, start
+    # the columns as they are, not copied in one by one (0.17 s of a 40 h CSV's ingest)
+    table = {"t": (t_base - start) / 1e9} | {name: cols[name] for name in CANONICAL_COLUMNS[1:] if name in cols}
+    return pd.DataFrame(table, copy=False), start
 
 
 def detect_heading_units(psi: np.ndarray, units: str, source: str, hint: str | None = None) -> str:
