@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -23,10 +24,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def cli(*args) -> float:
-    t0 = time.perf_counter()
+def busy_cpu_s() -> float:
+    """CPU seconds this machine has spent busy so far (all processes, from /proc/stat): the
+    batch's children are reaped by the forkserver, beyond what rusage of ours can see."""
+    with open("/proc/stat") as f:
+        user, nice, system, _idle, _iowait, irq, softirq = (int(v) for v in f.readline().split()[1:8])
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
+CPU: dict[str, float] = {}
+
+
+def cli(*args, name: str | None = None) -> float:
+    c0, t0 = busy_cpu_s(), time.perf_counter()
     subprocess.run([sys.executable, "-m", "replay.cli", *map(str, args), "-q"], check=True, capture_output=True)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    if name:
+        CPU[name] = busy_cpu_s() - c0
+    return wall
 
 
 def main() -> None:
@@ -85,11 +100,16 @@ def bench_batch(a, d: Path) -> None:
         os.environ["AUV_REPLAY_BATCH_SUBPROCESS"] = "1"
         t_interp = cli("batch", "calibrate", logs, "-o", d / "interp.parquet", "--scheduler", "synchronous")
         del os.environ["AUV_REPLAY_BATCH_SUBPROCESS"]
-    t_seq = cli("batch", "calibrate", logs, "-o", d / "seq.parquet", "--scheduler", "synchronous")
-    t_dask = cli("batch", "calibrate", logs, "-o", d / "dask.parquet", "--workers", "2")
+    t_seq = cli("batch", "calibrate", logs, "-o", d / "seq.parquet", "--scheduler", "synchronous", name="seq")
+    t_dask = cli("batch", "calibrate", logs, "-o", d / "dask.parquet", "--workers", "2", name="dask")
     n = a.logs
     print(f"batch calibrate of {n} logs: Dask 2 workers {t_dask:.1f} s, sequential loop {t_seq:.1f} s: "
           f"{t_seq / t_dask:.2f}x (goal >= 1.7x)")
+    cores = os.cpu_count() or 2
+    print(f"  CPU busy (the whole machine): sequential loop {CPU['seq']:.1f} s ({CPU['seq'] / t_seq:.2f} cores on "
+          f"average: the next child forks while a log runs), Dask {CPU['dask']:.1f} s ({CPU['dask'] / t_dask:.2f} of "
+          f"{cores}); so on {cores} cores 2 workers reach at most {cores * t_seq / CPU['dask']:.2f}x with Dask's CPU as "
+          f"it is, {cores * t_seq / CPU['seq']:.2f}x with none")
     print(f"  the command in this process, log after log: {t_pure:.1f} s ({t_pure / n * 1e3:.0f} ms a log; read_log + "
           f"calibrate alone {t_functions / n * 1e3:.0f} ms); so each log's isolation costs "
           f"{(t_seq - t_pure) / n * 1e3:.0f} ms (a child forked from the forkserver ahead of its log, the batch's "
