@@ -6,7 +6,7 @@ intervals at the pairs of a grid; each pair inside the hull is checked against t
 vehicle's own limit cycle there (sim.limit_cycle, noiseless). Prints the coverage and the
 error spread. Runs the CLI in this process, as a user's commands.
 
-    .venv/bin/python benchmarks/bench_levels_coverage.py [--n 10] [--samples 100]
+    .venv/bin/python benchmarks/bench_levels_coverage.py [--n 10] [--samples 100] [--seed-base 30000]
 """
 from __future__ import annotations
 
@@ -68,10 +68,10 @@ def trial(vehicle, rng):
     return pd.concat(parts, ignore_index=True)
 
 
-def vehicles(n):
+def vehicles(n, base=30_000):
     seed = 0
     while n > 0:
-        rng = np.random.default_rng(30_000 + seed)
+        rng = np.random.default_rng(base + seed)
         seed += 1
         v = random_vehicle(rng)
         try:
@@ -87,11 +87,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=10)
     ap.add_argument("--samples", type=int, default=100)
+    ap.add_argument("--seed-base", type=int, default=30_000,
+                    help="the vehicles' seeds start here (VF_MODEL_SD was set on 30000+; 40000+ checks it)")
+    ap.add_argument("--csv", help="write each pair's errors and intervals (relative to the truth) here")
     args = ap.parse_args()
     rows, refused, undetermined = [], [], []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
-        for seed, v, rng in vehicles(args.n):
+        for seed, v, rng in vehicles(args.n, args.seed_base):
             log, model = Path(d) / f"t{seed}.mcap", Path(d) / f"m{seed}.json"
             write_mission_mcap(log, sense(trial(v, rng), SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
                                1_780_308_000_000_000_000, "x", (38.7, -9.2), {"origin": [38.7, -9.2]}, 0.5)
@@ -115,10 +118,13 @@ def main() -> None:
                 rows.append({"seed": seed, "a0": r["a0"], "da": r["da"],
                              "err": math.remainder(r["delta_psi_deg"] - dpsi, 360.0),
                              "covered": lo - 1e-9 <= dpsi + round((lo - dpsi) / 360) * 360 <= hi + 1e-9,
-                             "vf_err": r["v_f"] / lc.v_f - 1, "vf_covered": vlo <= lc.v_f <= vhi})
+                             "vf_err": r["v_f"] / lc.v_f - 1, "vf_covered": vlo <= lc.v_f <= vhi,
+                             "vf_lo": vlo / lc.v_f - 1, "vf_hi": vhi / lc.v_f - 1})
             print(f"vehicle {seed}: {sum(1 for x in rows if x['seed'] == seed)} pairs inside the hull "
                   f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     df = pd.DataFrame(rows)
+    if args.csv:
+        df.to_csv(args.csv, index=False)
     err = df.err.abs()
     print(f"{df.seed.nunique()} vehicles, {len(df)} pairs inside their trial's tested hull; "
           f"{len(refused)} vehicle(s) refused")

@@ -443,5 +443,7 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
         current=cur, current_ci=((cur[0] - q * cn_se, cur[0] + q * cn_se), (cur[1] - q * ce_se, cur[1] + q * ce_se)),
         command_delay=delay, limit_cycle=lc_json, turning_radius=radius, nrmse=nrmse, converged=converged,
         message=str(sol.message), segments=len(prob.idx), warnings=warnings,
-        param_log_cov={"names": list(prob.free), "matrix": log_cov.tolist()},
+        # with its degrees of freedom: as many independent pieces as segments, less one (the
+        # cluster-robust covariance from few clusters is itself uncertain; levels draws from a t)
+        param_log_cov={"names": list(prob.free), "matrix": log_cov.tolist(), "dof": max(len(prob.idx) - 1, 1)},
     )

@@ -43,7 +43,10 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
                 log_cov: dict | None = None) -> list[VehicleParams]:
     """`n` parameter sets drawn log-normally about `params` (masses and damping stay positive):
     from the fit's covariance of the parameters' logs where it is given (`fit -o` writes it;
-    poorly identified parameters that trade off keep the limit cycle, as the log did), else
+    poorly identified parameters that trade off keep the limit cycle, as the log did), as a
+    multivariate t with the covariance's degrees of freedom where it states them (a
+    covariance from 17 segments is itself known to ±17 %: normal draws gave V_f intervals
+    that covered the truth in 88 % over random vehicles), else
     each parameter independently with its standard error, which ignores the trade-offs and
     gives intervals that are too wide. Parameters with neither are held."""
     rng = np.random.default_rng(seed)
@@ -61,9 +64,12 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
             names, C = [names[i] for i in keep], C[np.ix_(keep, keep)]
             w, V = np.linalg.eigh((C + C.T) / 2)
             L = V * np.sqrt(np.clip(w, 0, None))  # C = L L', positive semidefinite part
+            dof = _dof(log_cov.get("dof"))
             out = []
             for _ in range(n):
                 z = L @ rng.normal(size=len(names))
+                if dof is not None:  # a multivariate t: the covariance itself estimated from dof + 1 pieces
+                    z = z / math.sqrt(rng.chisquare(dof) / dof)
                 out.append(dataclasses.replace(params, **{k: base[k] * math.exp(z[i]) for i, k in enumerate(names)}))
             return out
     names = [k for k, se in stderr.items() if k in base and se is not None and math.isfinite(se) and se > 0
@@ -73,6 +79,29 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
         upd = {k: base[k] * math.exp(rng.normal(0.0, stderr[k] / abs(base[k]))) for k in names}
         out.append(dataclasses.replace(params, **upd))
     return out
+
+
+# The fitted model's V_f also carries a systematic error that no parameter draw shows (1 Hz
+# GPS between fixes, the controller's timing, the current's own model error): over 17 random
+# vehicles fitted from three-pair trials (bench_levels_coverage, vehicles 30000+), whole
+# vehicles came out 2-4 % off with intervals of ±1.5-4 %, and the intervals covered 87 % of
+# the pairs. Counted as 1 % (1 sd) beside the draws' spread; checked on 20 other vehicles.
+VF_MODEL_SD = 0.01
+
+
+def _with_model_error(nom: float, lo: float, hi: float, sd: float) -> tuple[float, float]:
+    """A 95 % interval about `nom` widened by a normal error of `sd` in quadrature, each side."""
+    z = 1.959964
+    return nom - math.hypot(nom - lo, z * sd), nom + math.hypot(hi - nom, z * sd)
+
+
+def _dof(v) -> float | None:
+    """The covariance's degrees of freedom as the model file gives them, or None (a normal)."""
+    try:
+        v = float(v)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v >= 1 else None
 
 
 def _wrap_deg(d):
@@ -118,6 +147,8 @@ def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = 
                         # skewed likelihood): the interval is widened to the mirror image, so it
                         # never ends at the value it is an interval of
                         lo, hi = min(lo, 2 * nom - hi), max(hi, 2 * nom - lo)
+                    if q == "v_f" and math.isfinite(nom):
+                        lo, hi = _with_model_error(nom, lo, hi, VF_MODEL_SD * abs(nom))
                     row[q + "_ci"] = [float(lo), float(hi)]
             if good.sum() < len(mine):
                 row["note"] = f"{len(mine) - int(good.sum())} of {len(mine)} draws found no limit cycle"

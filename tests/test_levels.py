@@ -185,3 +185,39 @@ def test_a_parameter_the_fit_could_not_bound_is_held_and_a_pair_it_leaves_open_i
     rows = [dict(wide, a0=50, da=20), dict(fine)]
     rec = recommend(rows, current=0.01)
     assert rec["best"] == {"a0": 60, "da": 20}
+
+
+def test_draws_from_a_covariance_of_few_segments_are_a_t_with_its_degrees_of_freedom():
+    """`fit -o` writes the covariance's degrees of freedom (segments less one): the draws are
+    then a multivariate t, whose 95 % range of a log is t(dof) standard deviations each side
+    (scipy.stats' quantile, a separate computation), not the normal's 1.96. A model file
+    without them keeps the normal draws."""
+    import numpy as np
+    from scipy import stats
+
+    from estimators.levels import draw_params
+
+    sd, n = 0.1, 20000
+    for dof, q in ((4, stats.t.ppf(0.975, 4)), (None, stats.norm.ppf(0.975))):
+        cov = {"names": ["m_u"], "matrix": [[sd**2]]} | ({"dof": dof} if dof else {})
+        z = np.log([d.m_u / MEDUSA.m_u for d in draw_params(MEDUSA, {"m_u": 1.0}, n, 3, cov)])
+        lo, hi = np.percentile(z, [2.5, 97.5])
+        assert abs((hi - lo) / 2 - q * sd) < 0.04 * q * sd, (dof, (hi - lo) / 2, q * sd)
+
+
+def test_the_v_f_interval_keeps_the_models_own_error_where_the_draws_hardly_spread():
+    """Parameters known to 1e-6 leave the draws almost one limit cycle; V_f's interval still
+    holds the model's systematic 1 % (1 sd): ±1.96 % of V_f about the model's value, while
+    Δψ's interval stays as narrow as its draws (the limit cycles' own numerical spread, about
+    a tenth of a degree)."""
+    import math
+
+    from estimators.levels import VF_MODEL_SD, table
+
+    se = {k: abs(v) * 1e-6 for k, v in MEDUSA.to_dict().items() if v}
+    row, = table(MEDUSA, [(45.0, 15.0)], se, samples=20, seed=1)
+    lo, hi = row["v_f_ci"]
+    assert math.isclose((hi - lo) / 2, 1.959964 * VF_MODEL_SD * row["v_f"], rel_tol=1e-3)
+    assert math.isclose((lo + hi) / 2, row["v_f"], rel_tol=1e-4)
+    dlo, dhi = row["delta_psi_deg_ci"]
+    assert dhi - dlo < 0.5
