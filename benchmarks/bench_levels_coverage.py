@@ -65,7 +65,7 @@ def trial(vehicle, rng):
         parts.append(tr.iloc[1:] if parts else tr)
         last = tr.iloc[-1]
         state, nu, t0 = (last.x, last.y, last.psi), (last.u, last.v, last.r), float(last.t)
-    return pd.concat(parts, ignore_index=True)
+    return pd.concat(parts, ignore_index=True), cur
 
 
 def vehicles(n, base=30_000):
@@ -91,15 +91,18 @@ def main() -> None:
                     help="the vehicles' seeds start here (VF_MODEL_SD was set on 30000+; 40000+ checks it)")
     ap.add_argument("--csv", help="write each pair's errors and intervals (relative to the truth) here")
     args = ap.parse_args()
-    rows, refused, undetermined = [], [], []
+    rows, refused, undetermined, currents = [], [], [], []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         for seed, v, rng in vehicles(args.n, args.seed_base):
             log, model = Path(d) / f"t{seed}.mcap", Path(d) / f"m{seed}.json"
-            write_mission_mcap(log, sense(trial(v, rng), SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
+            motion, cur = trial(v, rng)
+            write_mission_mcap(log, sense(motion, SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
                                1_780_308_000_000_000_000, "x", (38.7, -9.2), {"origin": [38.7, -9.2]}, 0.5)
             try:
                 run_cli("fit", log, "-o", model, "-q")
+                ci = json.loads(model.read_text())["fit"]["current_ci"]
+                currents.append(all(lo <= c <= hi for (lo, hi), c in zip((ci["n"], ci["e"]), cur)))
                 table = json.loads(run_cli("levels", "--model", model, "--a0", ",".join(map(str, A0S)), "--da",
                                            ",".join(map(str, DAS)), "--samples", args.samples, "--json", "-q"))
             except Refused as exc:
@@ -137,6 +140,8 @@ def main() -> None:
     print(f"Δψ 95 % interval covers the truth: {100 * df.covered.mean():.0f} %")
     print(f"V_f error median {100 * df.vf_err.abs().median():.1f} %  90th pct {100 * df.vf_err.abs().quantile(0.9):.1f} %")
     print(f"V_f 95 % interval covers the truth: {100 * df.vf_covered.mean():.0f} %")
+    print(f"the fit's current: its 95 % interval covers the true current (N and E) in {100 * np.mean(currents):.0f} % "
+          f"of {len(currents)} trials")
     print("worst five:")
     for _, r in df.loc[err.sort_values(ascending=False).index[:5]].iterrows():
         print(f"  vehicle {r.seed:3d} at {r.a0:g}/{r.da:g}: Δψ {r.err:+.2f}° ({'in' if r.covered else 'OUT of'} its "
