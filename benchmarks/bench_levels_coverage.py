@@ -102,7 +102,9 @@ def main() -> None:
             try:
                 run_cli("fit", log, "-o", model, "-q")
                 ci = json.loads(model.read_text())["fit"]["current_ci"]
-                currents.append(all(lo <= c <= hi for (lo, hi), c in zip((ci["n"], ci["e"]), cur)))
+                currents.append({"seed": seed, "ok": all(lo <= c <= hi for (lo, hi), c in zip((ci["n"], ci["e"]), cur)),
+                                 "z": [(2 * c - lo - hi) / (hi - lo) * 1.96 for (lo, hi), c in zip((ci["n"], ci["e"]), cur)],
+                                 "err_mm_s": [1000 * ((lo + hi) / 2 - c) for (lo, hi), c in zip((ci["n"], ci["e"]), cur)]})
                 table = json.loads(run_cli("levels", "--model", model, "--a0", ",".join(map(str, A0S)), "--da",
                                            ",".join(map(str, DAS)), "--samples", args.samples, "--json", "-q"))
             except Refused as exc:
@@ -140,8 +142,12 @@ def main() -> None:
     print(f"Δψ 95 % interval covers the truth: {100 * df.covered.mean():.0f} %")
     print(f"V_f error median {100 * df.vf_err.abs().median():.1f} %  90th pct {100 * df.vf_err.abs().quantile(0.9):.1f} %")
     print(f"V_f 95 % interval covers the truth: {100 * df.vf_covered.mean():.0f} %")
-    print(f"the fit's current: its 95 % interval covers the true current (N and E) in {100 * np.mean(currents):.0f} % "
-          f"of {len(currents)} trials")
+    print(f"the fit's current: its 95 % interval covers the true current (N and E) in "
+          f"{100 * np.mean([c['ok'] for c in currents]):.0f} % of {len(currents)} trials")
+    for c in currents:
+        if not c["ok"]:
+            print(f"  vehicle {c['seed']}: current off by N {c['err_mm_s'][0]:+.2f}, E {c['err_mm_s'][1]:+.2f} mm/s, "
+                  f"{c['z'][0]:+.1f} and {c['z'][1]:+.1f} of its standard errors")
     print("worst five:")
     for _, r in df.loc[err.sort_values(ascending=False).index[:5]].iterrows():
         print(f"  vehicle {r.seed:3d} at {r.a0:g}/{r.da:g}: Δψ {r.err:+.2f}° ({'in' if r.covered else 'OUT of'} its "

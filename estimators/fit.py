@@ -56,12 +56,13 @@ class Fit:
             "current_ci": {"n": list(self.current_ci[0]), "e": list(self.current_ci[1])},
             "limit_cycle": self.limit_cycle,
             "nrmse": self.nrmse,
+            "converged": bool(self.converged),
             "warnings": list(self.warnings),
         }
 
 
 GAP_S = 2.0
-CURRENT_MODEL_SD = 0.0007  # m/s, see fit()
+CURRENT_MODEL_SD = 0.0010  # m/s, see fit()
 FINAL_NFEV = 80  # evaluations of the last stage (about 30 ms each on a 30-minute log)
 
 
@@ -431,7 +432,10 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     q = _t_quantile(len(prob.idx) - 1)  # as many independent pieces as segments
     # The current's statistical error is a few mm/s; over 20 random vehicles the estimate
     # also carried a systematic part of up to 1.6 mm/s that no spread of the residuals
-    # shows (the sandwich interval covered N 85 %, E 80 %): counted as 0.7 mm/s (1 sd).
+    # shows (the sandwich interval covered N 85 %, E 80 %): counted as 0.7 mm/s (1 sd) at
+    # first. Over 40 more vehicles from three-pair trials (bench_levels_coverage, vehicles
+    # 30000+ and 40000+) that still covered 85 %, five misses just outside (1.4-3.7 mm/s, at
+    # 2.0-2.3 half-widths): 1.0 mm/s covers them, checked on 20 other vehicles (50000+).
     g = len(prob.free)
     cn_se, ce_se = (math.hypot(float(se[i]), CURRENT_MODEL_SD) for i in (g, g + 1))
     _unidentified(prob, sol, params, fix_name, stderr, warnings)

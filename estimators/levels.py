@@ -157,6 +157,18 @@ def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = 
     return rows
 
 
+def mark_unconverged(rows: list[dict]) -> None:
+    """Every pair of a model whose fit stopped before a minimum is UNDETERMINED: its intervals
+    are the curvature of a slope, not an uncertainty (a fit still creeping along a valley gave
+    Δψ 16-23° and V_f 29 % off with intervals that excluded the truth, at pairs the trial
+    had tested)."""
+    for row in rows:
+        if row.get("settled"):
+            row["determined"] = False
+            row["note"] = ("the fit of this model did not converge (its optimiser was still creeping along a "
+                           "valley when it stopped): no interval bounds its error; fit it again from a longer log")
+
+
 def _mark_determined(row: dict) -> None:
     """`determined`: whether the model's uncertainty leaves a value to act on at this pair. A
     Δψ interval wider than ±30°, or a V_f interval that reaches 0, does not (a fit that could

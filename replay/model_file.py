@@ -76,6 +76,14 @@ def tested_levels(spec: str) -> list[tuple[float, float]]:
     return [p for p in out if all(math.isfinite(v) and 0 <= v <= 100 for v in p)]
 
 
+def fit_unconverged(spec: str) -> bool:
+    """Whether a `fit -o` file says its optimiser stopped before a minimum (creeping along a
+    flat valley): its covariance then describes no minimum and bounds nothing."""
+    data = _data(spec)
+    fitd = data.get("fit") if isinstance(data, dict) else None
+    return isinstance(fitd, dict) and fitd.get("converged") is False
+
+
 def model_uncertainty(spec: str, option: str) -> tuple[dict, dict | None]:
     """The standard errors and the log-parameter covariance of a `fit -o` file (none for
     'medusa' or a bare parameter file)."""

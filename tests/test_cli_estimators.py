@@ -9,7 +9,7 @@ from tests.conftest import run_cli
 CAL_KEYS = {"delta_psi_deg", "delta_psi_ci_deg", "v_f", "v_f_ci", "v_xf", "v_yf", "period_s", "cycles",
             "transient_end_s", "a0", "da", "switch_axis_deg", "current", "unmeasured_current_deg_per_cm_s", "positions",
             "warnings"}
-FIT_KEYS = {"params", "param_stderr", "param_log_cov", "scale_fixed_by", "current", "current_ci", "limit_cycle", "nrmse", "warnings"}
+FIT_KEYS = {"params", "param_stderr", "param_log_cov", "scale_fixed_by", "current", "current_ci", "limit_cycle", "nrmse", "converged", "warnings"}
 
 
 @pytest.fixture(scope="module")

@@ -126,6 +126,18 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     wrong = run_cli("levels", "--vehicle", "medusa", "--a0", "50", "--da", "15", "--log", log)
     assert wrong.returncode == 0 and wrong.stdout.count("DISAGREE") == 3
+    # the same model, said by its fit not to have converged: no pair is a value to load
+    data = json.loads(model.read_text())
+    assert data["fit"]["converged"] is True
+    data["fit"]["converged"] = False
+    creeping = tmp_path / "creeping.json"
+    creeping.write_text(json.dumps(data))
+    res = run_cli("levels", "--model", creeping, "--a0", "50,60", "--da", "15,20", "--samples", "20", "--json",
+                  "--current", "0.03")
+    assert res.returncode == 0, res.stderr
+    j = json.loads(res.stdout)
+    assert all(r["determined"] is False and "did not converge" in r["note"] for r in j["rows"] if r["settled"])
+    assert j["recommendation"]["best"] is None and j["recommendation"]["smallest_a0"] is None
 
 
 def _levels_fig():

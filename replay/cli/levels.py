@@ -191,7 +191,7 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     recommendation and the checks against the trial."""
     from estimators import levels as lv
 
-    from ..model_file import load_model, model_uncertainty, tested_levels
+    from ..model_file import fit_unconverged, load_model, model_uncertainty, tested_levels
 
     params, _ = load_model(spec, opt)
     rate = parse_rate(controller_rate)
@@ -209,6 +209,8 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov,
                         done=counting("levels: ", "limit cycles"))
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
+    if fit_unconverged(spec) and param_sd is None:
+        lv.mark_unconverged(rows)
     tested = tested_levels(spec) + extra
     lv.mark_extrapolated(rows, tested)
     rec = lv.recommend(rows, float(current_speed), float(margin), allow_extrapolated=extrapolate) \
