@@ -259,16 +259,28 @@ def _reads_without_numba(path) -> tuple[int, bool]:
     return int(out[0]), out[1] == "False"
 
 
-def test_messages_are_found_from_their_index_and_an_index_that_disagrees_is_not_believed(tmp_path):
+def test_messages_are_found_from_their_index_and_an_index_that_disagrees_is_not_believed(tmp_path, monkeypatch):
     """An intact file of mcap's Writer is read from its message indexes, without numba's
     import (its compiled record walk cost a 16 h calibrate 0.9 s and 100 MiB). An index whose
     entry points at another message (a log time that disagrees), a byte off (no message
     record there) or at a message listed twice (so one is left out) is not believed: those
     chunks are walked, and every message is still read, the same as from the intact file."""
+    from replay.logs import mcap_scan, mcaplog
+
+    walked = []
+    real_walk = mcap_scan.walk_chunk
+
+    def counting_walk(data):
+        walked.append(data.size)
+        return real_walk(data)
+
+    monkeypatch.setattr(mcap_scan, "walk_chunk", counting_walk)
+    monkeypatch.setattr(mcaplog, "walk_chunk", counting_walk)
     path = tmp_path / "ok.mcap"
     n = spec_mcap(path, n=300, chunk_size=4096)
     intact = read_log(path)
     assert len(intact) == n and np.allclose(intact.x, 0.5 * np.arange(n))
+    assert not walked  # every chunk from its index
     assert _reads_without_numba(path) == (n, True)
     raw = path.read_bytes()
     entries = _message_index_entries(raw)
@@ -287,6 +299,7 @@ def test_messages_are_found_from_their_index_and_an_index_that_disagrees_is_not_
             struct.pack_into("<QQ", buf, at, t, o)
         p = tmp_path / f"{name.replace(' ', '_')}.mcap"
         p.write_bytes(bytes(buf))
+        walked.clear()
         df = read_log(p)
         assert len(df) == n and np.array_equal(df.x.to_numpy(), intact.x.to_numpy()), name
-        assert _reads_without_numba(p) == (n, False), name  # the walk read that chunk
+        assert walked, name  # the walk read that chunk
