@@ -45,8 +45,8 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
     from the fit's covariance of the parameters' logs where it is given (`fit -o` writes it;
     poorly identified parameters that trade off keep the limit cycle, as the log did), as a
     multivariate t with the covariance's degrees of freedom where it states them (a
-    covariance from 17 segments is itself known to ±17 %: normal draws gave V_f intervals
-    that covered the truth in 88 % over random vehicles), else
+    standard error from 17 segments is itself known to about ±17 %; the V_f interval's
+    under-coverage over random vehicles came from elsewhere, VF_MODEL_SD), else
     each parameter independently with its standard error, which ignores the trade-offs and
     gives intervals that are too wide. Parameters with neither are held."""
     rng = np.random.default_rng(seed)

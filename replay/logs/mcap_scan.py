@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import BadInputError
+from .cdr import Fields
 from .table import Recovery
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -412,8 +413,6 @@ def check_listings(data: np.ndarray, bases: list[int], sizes: list[int], listing
     One pass of numpy over a whole group of chunks: a compiled walk of the records would
     need numba (0.3 s of import, 0.5 s of set-up and 100 MiB at every start), and per-chunk
     checks cost more in calls than in bytes."""
-    from .cdr import Fields
-
     offs = np.concatenate([lst.offs + b for lst, b in zip(listings, bases)])
     ends_of_chunk = np.concatenate([np.full(lst.offs.size, b + n, np.int64) for lst, b, n in
                                     zip(listings, bases, sizes)])

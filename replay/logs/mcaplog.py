@@ -195,14 +195,11 @@ class McapLog:
             if data is None:
                 continue
             listing = None if salvaged else index_listing(self.buf, ref, data.size)
-            if listing is not None:  # checked against the bytes with the rest of its group
-                entry, has = (data, listing), True  # it holds a wanted channel (above)
-            else:
-                entry = _walked(data, chan_ids)
-                has = entry[1].size > 0
-                if salvaged:
-                    rec.salvaged_messages += int(entry[1].size)
-            if has:
+            # a listed chunk holds a wanted channel (above) and is checked with its group
+            entry = (data, listing) if listing is not None else _walked(data, chan_ids)
+            if salvaged:
+                rec.salvaged_messages += int(entry[1].size)
+            if listing is not None or entry[1].size:
                 if group and group_bytes + data.size > GROUP_BYTES:
                     flush()  # before, so a large chunk goes alone, uncopied (it is a view of the file)
                 group.append(entry)

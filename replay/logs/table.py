@@ -210,8 +210,8 @@ def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_g
         out[np.abs(t_dst - t_src[0]) <= max_gap_ns] = v[0]
         return out
     key = ("interp", id(t_src)) if every and memo is not None else None
-    if key is not None and key in memo:
-        ts, td, bad = memo[key]
+    if key is not None and key in memo and memo[key][0] is t_src:
+        _, ts, td, bad = memo[key]
     else:
         ts = (t_src - t_src[0]).astype(np.float64)
         td = (t_dst - t_src[0]).astype(np.float64)
@@ -221,7 +221,7 @@ def _interp_with_gaps(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_g
         bad = (gap > max_gap_ns) & (near > 0)
         bad |= (td < ts[0]) | (td > ts[-1])
         if key is not None:
-            memo[key] = (ts, td, bad)
+            memo[key] = (t_src, ts, td, bad)  # the clock itself held: its id is no later array's
     out = np.interp(td, ts, v)
     out[bad] = np.nan
     return out
@@ -280,14 +280,14 @@ def _held_values(t_src: np.ndarray, v: np.ndarray, t_dst: np.ndarray, max_gap_ns
     if t_src.size == 0:
         return out
     key = ("held", id(t_src)) if every and memo is not None else None
-    if key is not None and key in memo:
-        i, valid = memo[key]
+    if key is not None and key in memo and memo[key][0] is t_src:
+        _, i, valid = memo[key]
     else:
         i = np.searchsorted(t_src, t_dst, side="right") - 1
         valid = (i >= 0) & (t_dst - t_src[np.clip(i, 0, None)] <= max_gap_ns)
         i = i[valid]
         if key is not None:
-            memo[key] = (i, valid)
+            memo[key] = (t_src, i, valid)
     out[valid] = v[i]
     return out
 
@@ -317,8 +317,7 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
     t_base = _with_switch_instants(t_base, streams)
     max_gap_ns = max_gap_s * 1e9
     cols: dict[str, np.ndarray] = {}
-    memo: dict = {}  # per clock, for the columns that share it (its arrays stay alive in `kept`)
-    kept = []
+    memo: dict = {}  # per clock, for the columns that share it
     for name in list(streams):
         st = streams.pop(name)  # consumed: each stream goes once its column is built
         v = st.data[name]
@@ -332,7 +331,6 @@ def merge(streams: dict[str, Stream], max_gap_s: float = DEFAULT_MAX_GAP_S) -> t
             cols[name] = _held_values(st.t_ns, v, t_base, max_gap_ns, memo)
         else:
             cols[name] = _interp_with_gaps(st.t_ns, v, t_base, max_gap_ns, memo)
-        kept.append(st.t_ns)  # an id in `memo` is never a later array's
     start = int(t_base[0])
     # the columns as they are, not copied in one by one (0.17 s of a 40 h CSV's ingest)
     table = {"t": (t_base - start) / 1e9} | {name: cols[name] for name in CANONICAL_COLUMNS[1:] if name in cols}
