@@ -559,3 +559,40 @@ def test_fast_navsatfix_and_float64_match_the_generic_decoder(tmp_path, frame):
     # and against what was written (NaN where the fix was STATUS_NO_FIX)
     np.testing.assert_array_equal(fast["/v/gps"].data["lat"], np.where(status < 0, np.nan, lat))
     np.testing.assert_array_equal(fast["/v/thrusters/port"].data["a_p"], cmd)
+
+
+def test_fields_gather_every_residue_as_struct_reads_them():
+    """cdr.Fields against struct.unpack_from at messages that lie at every byte residue: single
+    fields of each width, a run of doubles, a packed record header; a field past the buffer's
+    end raises (a bound that failed would read another message's bytes, or past the chunk)."""
+    import struct as st
+
+    from replay.logs.cdr import Fields
+    from replay.logs.mcap_scan import MESSAGE_HEAD
+
+    rng = np.random.default_rng(7)
+    buf = rng.integers(0, 256, 20_000, dtype=np.uint8)
+    offs = np.sort(rng.choice(19_000, 400, replace=False))
+    assert set((offs % 8).tolist()) == set(range(8))
+    raw = buf.tobytes()
+    f = Fields(buf, offs)
+    for off, code, dtype in ((3, "<d", "<f8"), (8, "<I", "<u4"), (5, "<h", "<i2"), (2, "<b", "i1"), (1, "<Q", "<u8")):
+        got = f.get(off, dtype)
+        want = [st.unpack_from(code, raw, int(o) + off)[0] for o in offs]
+        assert np.array_equal(got, np.array(want, dtype=dtype), equal_nan=True), dtype
+    run = f.rows(6, ("<f8", 5))
+    assert run.shape == (offs.size, 5)
+    want = np.array([st.unpack_from("<5d", raw, int(o) + 6) for o in offs])
+    assert np.array_equal(run, want, equal_nan=True)
+    head = f.rows(0, MESSAGE_HEAD)
+    want = [st.unpack_from("<BQHIQ", raw, int(o)) for o in offs]
+    for name, k in (("op", 0), ("len", 1), ("channel", 2), ("log_time", 4)):
+        assert head[name].tolist() == [w[k] for w in want], name
+    one = Fields(buf, offs[offs % 8 == 3])  # one residue: the gather without the scatter
+    assert np.array_equal(one.get(4, "<f8"), f.get(4, "<f8")[offs % 8 == 3], equal_nan=True)
+    last = int(offs.max())
+    with pytest.raises(IndexError):
+        f.get(buf.size - last - 7, "<f8")
+    with pytest.raises(IndexError):
+        f.rows(buf.size - last - 39, ("<f8", 5))
+    f.rows(buf.size - last - 40, ("<f8", 5))  # the last whole one is inside

@@ -124,67 +124,118 @@ def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[s
         return None
 
     out = _stamps(head)
-    for i, name in enumerate(ODOM_FIELDS):
-        if name in ODOM_USED:
-            out[name] = head.get(layout["pose"] + 8 * i, "<f8")
-    for i, name in enumerate(TWIST_FIELDS):
-        if name in ODOM_USED:
-            out[name] = head.get(layout["twist"] + 8 * i, "<f8")
-    out["cov_vx"] = head.get(layout["twist"] + 8 * 6, "<f8")
+    pose = head.rows(layout["pose"], ("<f8", len(ODOM_FIELDS)))
+    twist = head.rows(layout["twist"], ("<f8", len(TWIST_FIELDS) + 1))  # and the covariance's first
+    for cols, names in ((pose, ODOM_FIELDS), (twist, TWIST_FIELDS)):
+        for i, name in enumerate(names):
+            if name in ODOM_USED:
+                out[name] = cols[:, i]
+    out["cov_vx"] = twist[:, len(TWIST_FIELDS)]
     out["cov_wz"] = head.get(layout["twist"] + 8 * (6 + 35), "<f8")
     return out
 
 
 class Fields:
-    """Values of a fixed type at a fixed offset from each message's start, for many messages
-    in one byte buffer: numpy's index into a view of the buffer as that type, one view per
-    residue of the offsets modulo 8 (messages lie at any byte). A field costs a few ns a
-    message; the messages' bytes are never copied (a compiled byte copy needed numba's
-    import, 0.3 s and 100 MiB at every start, and ran at 35 ns a value)."""
+    """Fields at fixed offsets from each message's start, for many messages in one byte
+    buffer; the messages' bytes are never copied whole.
+
+    - `rows(off, dtype)`: a run of adjacent fields (the doubles of a pose, a record header)
+      as one (n, ...) array: each message's bytes of the run copied as one item, about 15 ns
+      a message for a run of 13 doubles (a single field costs about 6).
+    - `get(off, dtype)`: one field, by numpy's index into a view of the buffer as that type,
+      one view per residue of the offsets modulo 8 (messages lie at any byte): a gather and
+      a scatter, cheaper than a row of one value. Each message's index in such a view is its
+      offset's eighth, scaled, computed once for all fields; the field's own offset is a
+      slice of the view.
+
+    (A compiled byte copy needed numba's import, 0.3 s and 100 MiB at every start, and ran
+    at 35 ns a value.)"""
 
     def __init__(self, buf: np.ndarray, offsets: np.ndarray):
         self.buf = buf
         self.offsets = np.asarray(offsets, dtype=np.int64)
-        self.lo = int(self.offsets.min()) if self.offsets.size else 0
-        self.hi = int(self.offsets.max()) if self.offsets.size else 0
-        res = self.offsets % 8
-        groups = [(r, np.flatnonzero(res == r)) for r in range(8)]
-        self.groups = [(r, i, self.offsets[i]) for r, i in groups if i.size]
+        self.n = self.offsets.size
+        self.lo = int(self.offsets.min()) if self.n else 0
+        self.hi = int(self.offsets.max()) if self.n else 0
+        self._groups: list | None = None
+        self._bases: dict[tuple[int, int], np.ndarray] = {}
+
+    def _check(self, lo: int, hi: int) -> None:
+        if self.n and (self.lo + lo < 0 or self.hi + hi > self.buf.size):
+            raise IndexError("a field lies outside the chunk")
+
+    def rows(self, off: int, dtype) -> np.ndarray:
+        """The bytes at [off, off + dtype's size) of every message as an array of `dtype` (a
+        structured dtype, or a subarray such as ("<f8", 7) for (n, 7)); IndexError if one
+        does not lie inside."""
+        dt = np.dtype(dtype)
+        width = dt.itemsize
+        self._check(off, off + width)
+        # every byte's next `width` bytes as one opaque item (a 1-D index copies an item in one
+        # memcpy; a 2-D byte view's row index cost 2.5 times as much)
+        items = np.ndarray((max(self.buf.size - width + 1, 0),), np.dtype((np.void, width)), self.buf, strides=(1,))
+        block = items[self.offsets + off]
+        return block.view(dt) if dt.subdtype is None else block.view(dt.subdtype[0]).reshape((self.n,) + dt.subdtype[1])
+
+    @property
+    def groups(self) -> list:
+        if self._groups is None:
+            res = self.offsets & 7
+            if self.n and np.all(res == res[0]):  # one residue: no scatter
+                self._groups = [(int(res[0]), None, self.offsets >> 3)]
+            else:
+                groups = [(r, np.flatnonzero(res == r)) for r in range(8)]
+                self._groups = [(r, i, self.offsets[i] >> 3) for r, i in groups if i.size]
+        return self._groups
+
+    def _base(self, g: int, k: int) -> np.ndarray:
+        """Group g's messages' indexes in a view of k-byte items (from a start below k)."""
+        key = (g, k)
+        if key not in self._bases:
+            q8 = self.groups[g][2]
+            self._bases[key] = q8 if k == 8 else q8 * (8 // k)
+        return self._bases[key]
 
     def get(self, off: int, dtype: str) -> np.ndarray:
         """The field at `off` of every message (IndexError if one does not lie inside)."""
         dt = np.dtype(dtype)
         k = dt.itemsize
-        if self.offsets.size and (self.lo + off < 0 or self.hi + off + k > self.buf.size):
-            raise IndexError("a field lies outside the chunk")
+        self._check(off, off + k)
         if k == 1:
             return self.buf[self.offsets + off].view(dt)
-        out = np.empty(self.offsets.size, dt)
-        for r, i, o in self.groups:
+        out = np.empty(self.n, dt)
+        for g, (r, i, _) in enumerate(self.groups):
             s = (r + off) % k
-            view = self.buf[s:s + (self.buf.size - s) // k * k].view(dt)
-            out[i] = view[(o + (off - s)) // k]
+            view = self.buf[s:s + (self.buf.size - s) // k * k].view(dt)[(r + off - s) // k:]
+            if i is None:
+                out[...] = view[self._base(g, k)]
+            else:
+                out[i] = view[self._base(g, k)]
         return out
 
 
 ENCAPSULATION_U32 = int.from_bytes(ENCAPSULATION_LE, "little")
 
 
+HEAD = np.dtype([("enc", "<u4"), ("sec", "<i4"), ("nsec", "<u4"), ("frame_len", "<u4")])  # ends at frame_id's text
+
+
 def _same_head(buf: np.ndarray, offsets: np.ndarray) -> Fields | None:
     """The messages' fields, or None unless all share the little-endian encapsulation and the
-    frame_id length of the first (one layout)."""
+    frame_id length of the first (one layout). The header's words are kept as `head.header`."""
     head = Fields(buf, offsets)
-    enc = head.get(0, "<u4")
+    w = head.rows(0, HEAD)
+    enc = w["enc"]
     if int(enc[0]) & 0xFFFF != ENCAPSULATION_U32 & 0xFFFF or not np.all(enc == enc[0]):
         return None
-    flen = head.get(12, "<u4")
-    if not np.all(flen == flen[0]):
+    if not np.all(w["frame_len"] == w["frame_len"][0]):
         return None
+    head.header = w
     return head
 
 
 def _stamps(head: Fields) -> dict[str, np.ndarray]:
-    return {"stamp_sec": head.get(4, "<i4").astype(np.int64), "stamp_nsec": head.get(8, "<u4").astype(np.int64)}
+    return {"stamp_sec": head.header["sec"].astype(np.int64), "stamp_nsec": head.header["nsec"].astype(np.int64)}
 
 
 def navsatfix_layout(msg: np.ndarray) -> dict[str, int] | None:
@@ -213,8 +264,8 @@ def decode_navsatfix(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[
         return None
     out = _stamps(head)
     out["status"] = head.get(layout["status"], "<i1").astype(np.float64)
-    out["lat"] = head.get(layout["lat"], "<f8")
-    out["lon"] = head.get(layout["lat"] + 8, "<f8")
+    fix = head.rows(layout["lat"], ("<f8", 2))
+    out["lat"], out["lon"] = fix[:, 0], fix[:, 1]
     return out
 
 

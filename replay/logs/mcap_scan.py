@@ -403,6 +403,10 @@ def index_listing(buf, ref: ChunkRef, size: int) -> Listing | None:
     return Listing(offs[order], chans[order], entries[0::2][order].view(np.int64), set(ref.index))
 
 
+# a Message record's opcode, length and the body's channel, sequence and log time, packed
+MESSAGE_HEAD = np.dtype([("op", "u1"), ("len", "<u8"), ("channel", "<u2"), ("seq", "<u4"), ("log_time", "<u8")])
+
+
 def check_listings(data: np.ndarray, bases: list[int], sizes: list[int], listings: list[Listing]):
     """Whether the chunks at `bases` in `data` hold what their listings say: at each listed
     offset a message record of that channel and log time, the records in order without
@@ -416,14 +420,14 @@ def check_listings(data: np.ndarray, bases: list[int], sizes: list[int], listing
     offs = np.concatenate([lst.offs + b for lst, b in zip(listings, bases)])
     ends_of_chunk = np.concatenate([np.full(lst.offs.size, b + n, np.int64) for lst, b, n in
                                     zip(listings, bases, sizes)])
-    f = Fields(data, offs)
-    lens = f.get(1, "<u8")
-    if offs.size and (not np.all(f.get(0, "u1") == OP_MESSAGE) or np.any(lens < 22)
+    head = Fields(data, offs).rows(0, MESSAGE_HEAD)
+    lens = head["len"]
+    if offs.size and (not np.all(head["op"] == OP_MESSAGE) or np.any(lens < 22)
                       or np.any(lens > (ends_of_chunk - 9 - offs).astype(np.uint64))):
         return None
     lens = lens.astype(np.int64)
-    if not np.array_equal(f.get(9, "<u2"), np.concatenate([lst.chans for lst in listings])) \
-            or not np.array_equal(f.get(15, "<u8").view(np.int64), np.concatenate([lst.times for lst in listings])):
+    if not np.array_equal(head["channel"], np.concatenate([lst.chans for lst in listings])) \
+            or not np.array_equal(head["log_time"].view(np.int64), np.concatenate([lst.times for lst in listings])):
         return None
     ends = offs + 9 + lens
     if np.any(ends[:-1] > offs[1:]):  # overlap (a chunk's records end inside it: none crosses to the next)

@@ -164,34 +164,50 @@ class McapLog:
         # per-call overhead was half its ingest), while memory still holds only one group.
         group: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         group_bytes = 0
+        in_file: list[int | None] = []  # each group chunk's offset in the file, if its records are a view of it
         chan_ids = np.array(sorted(chans), dtype=np.int64)
 
         def flush():
-            nonlocal n_read, group, group_bytes
+            nonlocal n_read, group, group_bytes, in_file
             if not group:
                 return
-            big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
-            base = np.cumsum([0] + [g[0].size for g in group[:-1]])
+            if len(group) > 1 and all(at is not None for at in in_file):
+                # uncompressed chunks are views of the mapped file: the group is the span of
+                # the file that holds them, uncopied (a copy was 0.1 s of 771 MB)
+                big = np.frombuffer(self.buf, np.uint8, in_file[-1] + group[-1][0].size - in_file[0], in_file[0])
+                base = np.asarray(in_file, np.int64) - in_file[0]
+            else:
+                big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
+                base = np.cumsum([0] + [g[0].size for g in group[:-1]])
             group = _resolve_listings(group, big, base, chan_ids)
+            cat = [np.concatenate([g[k] for g in group]) for k in (1, 2, 3, 4)]
+            cat[0] += np.repeat(base, [g[1].size for g in group])
+            all_offs, all_lens, all_chans, all_times = cat
             for ch in chans:
-                parts = [(t[c == ch], o[c == ch] + b, n[c == ch]) for (_, o, n, c, t), b in zip(group, base)]
-                times = np.concatenate([p[0] for p in parts])
-                if not times.size:
+                sel = np.flatnonzero(all_chans == ch)
+                if not sel.size:
                     continue
-                offs = np.concatenate([p[1] for p in parts])
-                lens = np.concatenate([p[2] for p in parts])
+                times, offs, lens = all_times[sel], all_offs[sel], all_lens[sel]
                 st = self._decode_piece(self.scan.channels[ch], times, big, offs + 22, lens - 22, wanted[chans[ch]])
                 if st is not None:
                     pieces[chans[ch]].append(st)
                 n_read += int(times.size)
                 self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + int(times.size)
-            group, group_bytes = [], 0
+            del big
+            for at, g in zip(in_file, group):
+                if at is not None:
+                    self._release(at, g[0].size)
+            group, group_bytes, in_file = [], 0, []
 
         for ref in self.scan.chunks:
             if ref.channels is not None and not (ref.channels & set(chans)):
                 continue
             data, salvaged = _chunk_records(self.buf, ref, rec)
-            self._release(ref.data_off, ref.data_len)
+            # the bytes read go from memory: a compressed chunk's now, an uncompressed one's
+            # (its records are a view of them) once its group is decoded
+            view = data is not None and ref.compression in ("", "none") and not salvaged
+            if not view:
+                self._release(ref.data_off, ref.data_len)
             if data is None:
                 continue
             listing = None if salvaged else index_listing(self.buf, ref, data.size)
@@ -203,7 +219,10 @@ class McapLog:
                 if group and group_bytes + data.size > GROUP_BYTES:
                     flush()  # before, so a large chunk goes alone, uncopied (it is a view of the file)
                 group.append(entry)
+                in_file.append(ref.data_off if view else None)
                 group_bytes += data.size
+            elif view:
+                self._release(ref.data_off, ref.data_len)
             del data
         flush()
         n_read += self._loose_messages(chans, wanted, pieces)
