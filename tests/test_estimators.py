@@ -283,6 +283,14 @@ def test_the_running_median_is_each_windows_own_median():
         for i in range(t.size):
             ref[i] = np.nanmedian(v[(t >= t[i] - 1.5) & (t <= t[i] + 1.5)])
     assert np.array_equal(got, ref, equal_nan=True) and np.isnan(got).any()
+    # a long track's two medians side by side on two threads: each as on its own
+    from estimators import outliers
+
+    long_t = np.arange(outliers.PARALLEL_ROWS + 10) * 0.1
+    x, y = rng.normal(size=(2, long_t.size))
+    mx, my = outliers._running_medians(long_t, x, y, 1.5)
+    assert np.array_equal(mx, _running_median(long_t, x, 1.5)) and np.array_equal(my, _running_median(long_t, y, 1.5))
+    assert not np.array_equal(mx, my)
 
 
 def test_the_calibration_counts_the_jumped_fixes_and_the_gaps():
