@@ -63,7 +63,9 @@ class Fit:
 
 GAP_S = 2.0
 CURRENT_MODEL_SD = 0.0010  # m/s, see fit()
-FINAL_NFEV = 80  # evaluations of the last stage (about 30 ms each on a 30-minute log)
+FINAL_STARTS = 2  # the last stage runs from this many of the best short fits
+FINAL_NFEV = 200  # evaluations of the last stage at most (about 30 ms each on a 30-minute log); 80 had
+# stopped 3 of 20 random vehicles' fits short of the 97-121 they needed, and their pairs went UNDETERMINED
 
 
 def _sg(v: np.ndarray, dt: float, window_s: float, deriv: int = 0) -> np.ndarray:
@@ -270,16 +272,22 @@ def _optimise(prob, restart, short, starts, warnings, progress=None):
     3. long segments of that run, which resolve the slow drift, and so the current and the
        limit cycle, from the better of the two candidates."""
     try:
-        best = None
+        shorts = []
         say = progress or (lambda msg: None)
         for k, th0 in enumerate(starts, 1):
             s1 = least_squares(restart.fun, th0, jac=restart.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
             s2 = least_squares(short.fun, s1.x, jac=short.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
-            if best is None or s2.cost < best.cost:
-                best = s2
+            shorts.append(s2)
             say(f"short segments from start {k} of {len(starts)}: chi-square {2 * s2.cost:,.0f}")
-        say("the whole log's long segments (the drift, the current and the limit cycle)")
-        sol = least_squares(prob.fun, best.x, jac=prob.jac, method="lm", max_nfev=FINAL_NFEV, ftol=1e-10, xtol=1e-10)
+        # the last stage from the FINAL_STARTS best of the short fits, the lowest of its ends
+        # kept: the short segments rank the basins, not always the minimum within them
+        sol = None
+        for k, s2 in enumerate(sorted(shorts, key=lambda s: s.cost)[:FINAL_STARTS], 1):
+            say(f"the whole log's long segments (the drift, the current and the limit cycle), from {k}")
+            end = least_squares(prob.fun, s2.x, jac=prob.jac, method="lm", max_nfev=FINAL_NFEV, ftol=1e-10,
+                                xtol=1e-10)
+            if sol is None or end.cost < sol.cost:
+                sol = end
         if sol.success:
             return sol, True
         # Out of evaluations while creeping along a flat valley (the arm, a drag term near

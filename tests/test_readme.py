@@ -28,10 +28,14 @@ def readme_commands() -> list[str]:
 
 
 COMMANDS = readme_commands()
+# the main job, `auv-replay replay sample_logs/incident.mcap`, is run as written three times by
+# test_trust (cold cache, warm, one thread) and its output compared with the README's block;
+# a fourth run here would show only what those do
+MAIN = "auv-replay replay sample_logs/incident.mcap"
 
 
 def test_the_readme_has_runnable_commands():
-    assert {"auv-replay calibrate sample_logs/trial.csv", "auv-replay replay sample_logs/incident.mcap"} <= set(COMMANDS)
+    assert {"auv-replay calibrate sample_logs/trial.csv", MAIN} <= set(COMMANDS)
     assert any(c.startswith("auv-replay simulate --law homing") for c in COMMANDS)
 
 
@@ -43,7 +47,7 @@ def workdir(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("command", [c for c in COMMANDS if c != MAIN])
 def test_a_readme_command_runs_as_written(command, workdir):
     import contextlib
     import os

@@ -169,34 +169,8 @@ class McapLog:
 
         def flush():
             nonlocal n_read, group, group_bytes, in_file
-            if not group:
-                return
-            if len(group) > 1 and all(at is not None for at in in_file):
-                # uncompressed chunks are views of the mapped file: the group is the span of
-                # the file that holds them, uncopied (a copy was 0.1 s of 771 MB)
-                big = np.frombuffer(self.buf, np.uint8, in_file[-1] + group[-1][0].size - in_file[0], in_file[0])
-                base = np.asarray(in_file, np.int64) - in_file[0]
-            else:
-                big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
-                base = np.cumsum([0] + [g[0].size for g in group[:-1]])
-            group = _resolve_listings(group, big, base, chan_ids)
-            cat = [np.concatenate([g[k] for g in group]) for k in (1, 2, 3, 4)]
-            cat[0] += np.repeat(base, [g[1].size for g in group])
-            all_offs, all_lens, all_chans, all_times = cat
-            for ch in chans:
-                sel = np.flatnonzero(all_chans == ch)
-                if not sel.size:
-                    continue
-                times, offs, lens = all_times[sel], all_offs[sel], all_lens[sel]
-                st = self._decode_piece(self.scan.channels[ch], times, big, offs + 22, lens - 22, wanted[chans[ch]])
-                if st is not None:
-                    pieces[chans[ch]].append(st)
-                n_read += int(times.size)
-                self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + int(times.size)
-            del big
-            for at, g in zip(in_file, group):
-                if at is not None:
-                    self._release(at, g[0].size)
+            if group:
+                n_read += self._decode_group(group, in_file, chans, chan_ids, wanted, pieces)
             group, group_bytes, in_file = [], 0, []
 
         for ref in self.scan.chunks:
@@ -232,6 +206,39 @@ class McapLog:
                 rec.damaged = True  # not "intact": a message was lost
         rec.messages = n_read
         return {topic: _time_ordered(concat_streams(parts)) for topic, parts in pieces.items() if parts}, n_read
+
+    def _decode_group(self, group, in_file, chans, chan_ids, wanted, pieces) -> int:
+        """Decode a group of chunks (each (data, Listing) or its walked records) into `pieces`,
+        channel by channel; then let the pages of its uncompressed chunks go. How many
+        messages."""
+        if len(group) > 1 and all(at is not None for at in in_file):
+            # uncompressed chunks are views of the mapped file: the group is the span of
+            # the file that holds them, uncopied (a copy was 0.1 s of 771 MB)
+            big = np.frombuffer(self.buf, np.uint8, in_file[-1] + group[-1][0].size - in_file[0], in_file[0])
+            base = np.asarray(in_file, np.int64) - in_file[0]
+        else:
+            big = group[0][0] if len(group) == 1 else np.concatenate([g[0] for g in group])
+            base = np.cumsum([0] + [g[0].size for g in group[:-1]])
+        group = _resolve_listings(group, big, base, chan_ids)
+        cat = [np.concatenate([g[k] for g in group]) for k in (1, 2, 3, 4)]
+        cat[0] += np.repeat(base, [g[1].size for g in group])
+        all_offs, all_lens, all_chans, all_times = cat
+        n_read = 0
+        for ch in chans:
+            sel = np.flatnonzero(all_chans == ch)
+            if not sel.size:
+                continue
+            times, offs, lens = all_times[sel], all_offs[sel], all_lens[sel]
+            st = self._decode_piece(self.scan.channels[ch], times, big, offs + 22, lens - 22, wanted[chans[ch]])
+            if st is not None:
+                pieces[chans[ch]].append(st)
+            n_read += int(times.size)
+            self.read_counts[chans[ch]] = self.read_counts.get(chans[ch], 0) + int(times.size)
+        del big
+        for at, g in zip(in_file, group):
+            if at is not None:
+                self._release(at, g[0].size)
+        return n_read
 
     def _channels_of(self, wanted) -> dict[int, str]:
         """Every channel of a wanted topic whose schema is the topic's first, and its topic."""
