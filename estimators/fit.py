@@ -64,6 +64,7 @@ class Fit:
 GAP_S = 2.0
 CURRENT_MODEL_SD = 0.0010  # m/s, see fit()
 FINAL_STARTS = 2  # the last stage runs from this many of the best short fits
+PROBE_NFEV = 25  # evaluations a second start gets to show it is going lower
 FINAL_NFEV = 200  # evaluations of the last stage at most (about 30 ms each on a 30-minute log); 80 had
 # stopped 3 of 20 random vehicles' fits short of the 97-121 they needed, and their pairs went UNDETERMINED
 
@@ -261,6 +262,10 @@ def _scale_parameter(fix) -> tuple[str, float]:
     return fix_name, fix_value
 
 
+def _last_stage(prob, x0, max_nfev):
+    return least_squares(prob.fun, x0, jac=prob.jac, method="lm", max_nfev=max_nfev, ftol=1e-10, xtol=1e-10)
+
+
 def _optimise(prob, restart, short, starts, warnings, progress=None):
     """(solution, converged). Three stages, each a least-squares problem on the same
     parameters:
@@ -279,15 +284,18 @@ def _optimise(prob, restart, short, starts, warnings, progress=None):
             s2 = least_squares(short.fun, s1.x, jac=short.jac, method="lm", max_nfev=15, ftol=1e-8, xtol=1e-8)
             shorts.append(s2)
             say(f"short segments from start {k} of {len(starts)}: chi-square {2 * s2.cost:,.0f}")
-        # the last stage from the FINAL_STARTS best of the short fits, the lowest of its ends
-        # kept: the short segments rank the basins, not always the minimum within them
-        sol = None
-        for k, s2 in enumerate(sorted(shorts, key=lambda s: s.cost)[:FINAL_STARTS], 1):
-            say(f"the whole log's long segments (the drift, the current and the limit cycle), from {k}")
-            end = least_squares(prob.fun, s2.x, jac=prob.jac, method="lm", max_nfev=FINAL_NFEV, ftol=1e-10,
-                                xtol=1e-10)
-            if sol is None or end.cost < sol.cost:
-                sol = end
+        # the last stage from the best of the short fits, and a probe of PROBE_NFEV evaluations
+        # from the next FINAL_STARTS - 1, carried on only if it gets below the first's end: the
+        # short segments rank the basins, not always the minimum within them
+        say("the whole log's long segments (the drift, the current and the limit cycle)")
+        ranked = sorted(shorts, key=lambda s: s.cost)[:FINAL_STARTS]
+        sol = _last_stage(prob, ranked[0].x, FINAL_NFEV)
+        for s2 in ranked[1:]:
+            probe = _last_stage(prob, s2.x, PROBE_NFEV)
+            if probe.cost < sol.cost:
+                say("a second start reached lower: carried on")
+                end = probe if probe.success else _last_stage(prob, probe.x, FINAL_NFEV - PROBE_NFEV)
+                sol = end if end.cost < sol.cost else sol
         if sol.success:
             return sol, True
         # Out of evaluations while creeping along a flat valley (the arm, a drag term near

@@ -353,3 +353,39 @@ def test_the_fix_interval_of_an_interpolated_track_and_of_a_smooth_one():
     xf = 5.0 * np.sin(tf / 7.0) + rng.normal(0, 0.5, tf.size)
     assert fix_interval(t, np.interp(t, tf, xf)) == pytest.approx(1.0, abs=0.01)
     assert fix_interval(t, 5.0 * np.sin(t / 7.0)) == pytest.approx(0.1, abs=0.005)
+
+
+class _TwoBasins:
+    """A least-squares problem in one parameter with minima near x = 1 and x = 4: residuals
+    (x - 1)(x - 4) and a line through g(1) and g(4), so the two costs are about g(1)² and g(4)²."""
+
+    def __init__(self, g1: float, g4: float):
+        self.b = (g4 - g1) / 3.0
+        self.a = g1 - self.b
+
+    def fun(self, x):
+        return np.array([(x[0] - 1.0) * (x[0] - 4.0), self.a + self.b * x[0]])
+
+    def jac(self, x):
+        return np.array([[2.0 * x[0] - 5.0], [self.b]])
+
+
+def test_the_fit_keeps_the_lower_end_when_the_short_segments_rank_the_basins_otherwise():
+    """The short fits rank the basin near 1 first (cost 0.5 against 0.6), the whole log's
+    problem has its lower minimum near 4 (1 against 10): the last stage from the two best short
+    fits ends near 4. From the best short fit alone (the fit before: vehicle 25 of
+    bench_levels_coverage's 50000+ ended with chi-square 844,908 where 515,207 lay near the
+    truth) it ends near 1."""
+    from estimators import fit as F
+
+    prob, short = _TwoBasins(math.sqrt(10.0), 1.0), _TwoBasins(math.sqrt(0.5), math.sqrt(0.6))
+    starts = [np.array([1.3]), np.array([3.7])]
+    sol, converged = F._optimise(prob, short, short, starts, [])
+    assert converged and sol.x[0] > 3.0 and 2 * sol.cost < 1.0  # the basins part at 2.5
+    old = F.FINAL_STARTS
+    try:
+        F.FINAL_STARTS = 1
+        sol1, _ = F._optimise(prob, short, short, starts, [])
+    finally:
+        F.FINAL_STARTS = old
+    assert sol1.x[0] < 2.0 and 2 * sol1.cost > 5.0
