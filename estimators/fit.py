@@ -270,12 +270,14 @@ def _optimise(prob, restart, short, starts, warnings, progress=None):
     """(solution, converged). Three stages, each a least-squares problem on the same
     parameters:
     1. short segments, each restarted from the logged state: the turning geometry alone, the
-       widest basin (from the best of a grid of starts), but biased, because the logged
+       widest basin (from each of the best starts of a grid), but biased, because the logged
        velocities a segment starts from carry the position noise;
     2. the same short segments cut from one run through the whole log (no restarts, no
        bias), which moves the fit little and so converges quickly;
     3. long segments of that run, which resolve the slow drift, and so the current and the
-       limit cycle, from the better of the two candidates."""
+       limit cycle: from the best of the short fits, and from the next best if a probe of it
+       goes lower (a vehicle whose third grid start alone reached the truth's basin ended at
+       chi-square 844,908 against 515,207 with two)."""
     try:
         shorts = []
         say = progress or (lambda msg: None)
