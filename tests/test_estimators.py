@@ -161,8 +161,10 @@ def test_an_optimiser_out_of_evaluations_is_reported_not_hidden(monkeypatch):
 
     real = fit_module.least_squares
 
-    def starved(fun, x0, **kw):  # the real optimiser, its last stage stopped after 2 evaluations
-        return real(fun, x0, **{**kw, "max_nfev": 2 if kw.get("max_nfev") == fit_module.FINAL_NFEV else kw.get("max_nfev")})
+    last = {fit_module.FINAL_NFEV, fit_module.PROBE_NFEV, fit_module.FINAL_NFEV - fit_module.PROBE_NFEV}
+
+    def starved(fun, x0, **kw):  # the real optimiser, each run of its last stage stopped after 2 evaluations
+        return real(fun, x0, **{**kw, "max_nfev": 2 if kw.get("max_nfev") in last else kw.get("max_nfev")})
 
     monkeypatch.setattr(fit_module, "least_squares", starved)
     f = fit(_short_homing_log())
