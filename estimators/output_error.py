@@ -282,7 +282,7 @@ GROUPS = {"surge": ("m_u", "X_u", "X_uu"), "sway": ("m_v", "Y_v", "Y_vv"), "yaw"
 FACTORS = (0.5, 0.71, 1.0, 1.41, 2.0)
 
 
-def _grid_starts(short: _Problem, candidates: list[VehicleParams], cur0, keep: int = 4) -> list[np.ndarray]:
+def _grid_starts(short: _Problem, candidates: list[VehicleParams], cur0, keep: int = 3) -> list[np.ndarray]:
     """Starting points for the output error: each candidate with its surge, sway and yaw
     parameter groups scaled by factors of 0.5 to 2 (125 variants, costed in one batch);
     the `keep` cheapest. A vehicle far from MEDUSA otherwise lands in a wrong minimum."""
