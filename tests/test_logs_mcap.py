@@ -10,7 +10,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from replay.errors import BadInputError
 from replay.logs import open_log, read_log
-from replay.logs.cdr import decode_odometry_block, encode_odometry, encode_navsatfix
+from replay.logs.cdr import decode_odometry, encode_odometry, encode_navsatfix
 from replay.logs.msgdefs import definition
 from tests.conftest import ORIGIN, START_NS
 
@@ -86,8 +86,9 @@ def test_fast_odometry_decoder_matches_the_generic_one(tmp_path):
 
     with open(path, "rb") as f:
         raws = [m.data for _, _, m in make_reader(f).iter_messages()]
-    block = np.frombuffer(b"".join(raws), np.uint8).reshape(len(raws), -1)
-    fast = decode_odometry_block(block)
+    length = len(raws[0])
+    assert all(len(r) == length for r in raws)
+    fast = decode_odometry(np.frombuffer(b"".join(raws), np.uint8), np.arange(len(raws)) * length, length)
     for i, raw in enumerate(raws):
         g = generic_decode("nav_msgs/msg/Odometry", raw)
         assert fast["px"][i] == g.pose.pose.position.x and fast["qz"][i] == g.pose.pose.orientation.z

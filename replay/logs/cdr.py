@@ -93,37 +93,15 @@ def odometry_layout(msg: np.ndarray) -> dict[str, int] | None:
     return {"frame_len": flen, "child_len": clen, "pose": pose, "twist": twist}
 
 
-def _column(block: np.ndarray, off: int, dtype: str) -> np.ndarray:
-    width = np.dtype(dtype).itemsize
-    return np.ascontiguousarray(block[:, off:off + width]).view(dtype).ravel()
-
-
-def decode_odometry_block(block: np.ndarray) -> dict[str, np.ndarray] | None:
-    """Decode an (n, L) uint8 array of equal-length Odometry messages; None if layouts differ."""
-    layout = odometry_layout(block[0])
-    if layout is None:
-        return None
-    if not (np.all(block[:, 0:4] == block[0, 0:4]) and np.all(block[:, 12:16] == block[0, 12:16])):
-        return None
-    out = {"stamp_sec": _column(block, 4, "<i4").astype(np.int64), "stamp_nsec": _column(block, 8, "<u4").astype(np.int64)}
-    for i, name in enumerate(ODOM_FIELDS):
-        out[name] = _column(block, layout["pose"] + 8 * i, "<f8")
-    for i, name in enumerate(TWIST_FIELDS):
-        out[name] = _column(block, layout["twist"] + 8 * i, "<f8")
-    out["cov_vx"] = _column(block, layout["twist"] + 8 * 6, "<f8")
-    out["cov_wz"] = _column(block, layout["twist"] + 8 * (6 + 35), "<f8")
-    return out
-
-
 def decode_odometry(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[str, np.ndarray] | None:
     """Decode equal-length Odometry messages at `offsets` in `buf`, gathering only the bytes of
     the fields we use; None if their layouts differ (then the generic decoder takes over)."""
     layout = odometry_layout(buf[offsets[0]:offsets[0] + length])
-    head = _same_head(buf, offsets) if layout is not None else None
-    if head is None:
+    same = _same_head(buf, offsets) if layout is not None else None
+    if same is None:
         return None
-
-    out = _stamps(head)
+    head, words = same
+    out = _stamps(words)
     pose = head.rows(layout["pose"], ("<f8", len(ODOM_FIELDS)))
     twist = head.rows(layout["twist"], ("<f8", len(TWIST_FIELDS) + 1))  # and the covariance's first
     for cols, names in ((pose, ODOM_FIELDS), (twist, TWIST_FIELDS)):
@@ -220,22 +198,21 @@ ENCAPSULATION_U32 = int.from_bytes(ENCAPSULATION_LE, "little")
 HEAD = np.dtype([("enc", "<u4"), ("sec", "<i4"), ("nsec", "<u4"), ("frame_len", "<u4")])  # ends at frame_id's text
 
 
-def _same_head(buf: np.ndarray, offsets: np.ndarray) -> Fields | None:
-    """The messages' fields, or None unless all share the little-endian encapsulation and the
-    frame_id length of the first (one layout). The header's words are kept as `head.header`."""
+def _same_head(buf: np.ndarray, offsets: np.ndarray) -> tuple[Fields, np.ndarray] | None:
+    """The messages' fields and their header words (HEAD), or None unless all share the
+    little-endian encapsulation and the frame_id length of the first (one layout)."""
     head = Fields(buf, offsets)
-    w = head.rows(0, HEAD)
-    enc = w["enc"]
+    words = head.rows(0, HEAD)
+    enc = words["enc"]
     if int(enc[0]) & 0xFFFF != ENCAPSULATION_U32 & 0xFFFF or not np.all(enc == enc[0]):
         return None
-    if not np.all(w["frame_len"] == w["frame_len"][0]):
+    if not np.all(words["frame_len"] == words["frame_len"][0]):
         return None
-    head.header = w
-    return head
+    return head, words
 
 
-def _stamps(head: Fields) -> dict[str, np.ndarray]:
-    return {"stamp_sec": head.header["sec"].astype(np.int64), "stamp_nsec": head.header["nsec"].astype(np.int64)}
+def _stamps(words: np.ndarray) -> dict[str, np.ndarray]:
+    return {"stamp_sec": words["sec"].astype(np.int64), "stamp_nsec": words["nsec"].astype(np.int64)}
 
 
 def navsatfix_layout(msg: np.ndarray) -> dict[str, int] | None:
@@ -259,10 +236,11 @@ def decode_navsatfix(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[
     """Stamp, status, latitude and longitude of equal-length NavSatFix messages at `offsets`;
     None if their layouts differ."""
     layout = navsatfix_layout(buf[offsets[0]:offsets[0] + length])
-    head = _same_head(buf, offsets) if layout is not None else None
-    if head is None:
+    same = _same_head(buf, offsets) if layout is not None else None
+    if same is None:
         return None
-    out = _stamps(head)
+    head, words = same
+    out = _stamps(words)
     out["status"] = head.get(layout["status"], "<i1").astype(np.float64)
     fix = head.rows(layout["lat"], ("<f8", 2))
     out["lat"], out["lon"] = fix[:, 0], fix[:, 1]
