@@ -37,6 +37,13 @@ def campaign(tmp_path_factory):
     return d
 
 
+def _short_trial(k: int) -> bytes:
+    """The sample trial's first 5 minutes (a fit of them takes half the whole trial's), with
+    k trailing blank lines: another log's bytes for each k."""
+    lines = (SAMPLES / "trial.csv").read_bytes().splitlines(keepends=True)
+    return b"".join(lines[:7500]) + b"\n" * k
+
+
 def _rows(path):
     df = pd.read_parquet(path)
     return {Path(p).name if "split" not in p else "bags": r for p, r in zip(df.path, df.to_dict("records"))}
@@ -134,7 +141,7 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
             logs = tmp_path / "fits"
             logs.mkdir()
             for k in range(2):  # two logs (bytes differ by trailing blank lines), one per worker
-                (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
+                (logs / f"trial_{k}.csv").write_bytes(_short_trial(k))
             out = tmp_path / "fits.parquet"
             proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
                                      "--scheduler", addr], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -153,9 +160,13 @@ def test_a_real_scheduler_and_workers_on_loopback_and_a_worker_killed_mid_batch(
             assert proc.returncode == 0, stderr
             df = pd.read_parquet(out)
             assert len(df) == 2 and set(df.status) == {"ok"}, df[["path", "status", "message"]]
+            # Dask's own shutdown: 2.5 s, where SIGINT to a nanny whose worker was killed and
+            # restarted took 8 s
+            client.shutdown()
     finally:
         for p in procs[::-1]:
-            p.send_signal(signal.SIGINT)
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
         for p in procs:
             try:
                 p.wait(timeout=20)
@@ -202,7 +213,7 @@ def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()
     for k in range(3):
-        (logs / f"trial_{k}.csv").write_bytes((SAMPLES / "trial.csv").read_bytes() + b"\n" * k)
+        (logs / f"trial_{k}.csv").write_bytes(_short_trial(k))
     out = tmp_path / "fits.parquet"
     proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
                              "--scheduler", "synchronous"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -260,12 +271,15 @@ def test_csv_cells_that_would_be_formulas_stay_text():
 
 
 @pytest.mark.parametrize("peer", ["silent", "junk"])
-def test_a_scheduler_address_that_is_not_dask_is_one_line_within_seconds(tmp_path, peer):
+def test_a_scheduler_address_that_is_not_dask_is_one_line_within_seconds(tmp_path, peer, monkeypatch):
     """A listener that never answers, or answers junk, on loopback: one line and exit 2 within
-    the connect timeout (it hung for 90-120 s, or died of a 4.79 EiB allocation)."""
+    the connect timeout (it hung for 90-120 s, or died of a 4.79 EiB allocation). The timeout
+    is 1 s here, not the 5 s a user gets: the bound is what is tested, not its length."""
     import socket
     import threading
     import time
+
+    monkeypatch.setattr("replay.cluster.CONNECT_TIMEOUT_S", 1)
 
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
@@ -303,7 +317,7 @@ def test_a_scheduler_address_that_is_not_dask_is_one_line_within_seconds(tmp_pat
         srv.close()
     assert res.returncode == 2 and "cannot reach the Dask scheduler" in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) <= 2 and "Traceback" not in res.stderr
-    assert time.monotonic() - t0 < 60
+    assert "within 1 s" in res.stderr and time.monotonic() - t0 < 30
 
 
 def test_one_logs_odd_metadata_cannot_fail_the_summary(tmp_path):

@@ -74,6 +74,16 @@ def test_a_readme_command_runs_as_written(command, workdir):
         assert res.returncode == 2 and "no display" in res.stderr, res.stderr
         return
     assert res.returncode == 0, res.stderr
+    if argv[1:3] == ["replay", "sample_logs/medusa_bag"]:
+        the_medusa_bag_is_what_its_script_made(res.stdout)
+
+
+def the_medusa_bag_is_what_its_script_made(text: str):
+    """sample_logs/make_samples.py writes the split bags of a homing under law (22) with
+    MEDUSA's Δψ of about -90°, which reaches the target's radius."""
+    dpsi = float(re.search(r"^onboard controller: .*Δψ̂ = (-?[\d.]+)°", text, re.M).group(1))
+    assert dpsi == pytest.approx(-90.0, abs=2.5)
+    assert re.search(r"^time to 10 m +\d+ s", text, re.M), text  # logged: it got there
 
 
 def test_example_4_prints_the_last_switch_the_readme_quotes(workdir):

@@ -55,15 +55,8 @@ def test_the_script_regenerates_the_samples_exactly(tmp_path):
         assert digest(tmp_path / "out" / name) == digest(reference / name), name
 
 
-def test_the_incident_replays_as_the_readme_says(tmp_path):
-    res = run_cli("replay", SAMPLES / "incident.mcap", "--json", "--rrd", tmp_path / "incident.rrd")
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout)
-    assert out["fault_s"] == pytest.approx(60.0, abs=0.2)
-    assert out["controller"]["dpsi_deg"] == pytest.approx(-90.0, abs=2.0)
-    assert out["predicted"]["time_to_radius_s"] == pytest.approx(out["logged"]["time_to_radius_s"], rel=0.10)
-    # the current (2 cm/s setting East) shows; test_replay holds the ±0.5 cm/s criterion
-    assert 0.01 < out["model"]["current"]["e"] < 0.03 and abs(out["model"]["current"]["n"]) < 0.01
+# the incident's replay: test_trust checks what the README's main command prints of it, and
+# the_sample_incident_is_what_its_script_made there what the script put into it
 
 
 def test_the_trial_calibrates(tmp_path):
@@ -76,9 +69,5 @@ def test_the_trial_calibrates(tmp_path):
     assert out["delta_psi_deg"] == pytest.approx(truth, abs=1.5) and out["a0"] == 45
 
 
-def test_the_medusa_bags_replay_against_a_geodetic_target(tmp_path):
-    res = run_cli("replay", SAMPLES / "medusa_bag", "--target", "38.6925,-9.2255", "--json", "--rrd", tmp_path / "b.rrd")
-    assert res.returncode == 0, res.stderr
-    out = json.loads(res.stdout)
-    assert out["controller"]["dpsi_deg"] == pytest.approx(-90.0, abs=2.5)
-    assert out["logged"]["time_to_radius_s"] is not None
+# the split ROS 1 bags' replay against a geodetic target: test_readme runs the README's command
+# for it and checks what it prints (the_medusa_bag_is_what_its_script_made there)

@@ -69,10 +69,26 @@ def test_the_readme_block_is_what_a_fresh_clone_prints_cold_warm_and_on_one_thre
         assert same_text_but_last_digits(outs[0], readme_block()), "README block differs beyond the last digits"
     assert outs[1] == outs[0], "warm cache prints other numbers than cold"
     assert outs[2] == outs[0], "one thread prints other numbers than two"
+    the_sample_incident_is_what_its_script_made(outs[0])
     # the printed ways to open the recording run from this shell
     m = re.search(r"open it paused at the fault: (\S+) view \S+; or with (\S+) ", outs[0])
     for program, bare in ((m.group(1), "auv-replay"), (m.group(2), "rerun")):
         assert (ROOT / program).exists() or program == bare
+
+
+def the_sample_incident_is_what_its_script_made(text: str):
+    """What sample_logs/make_samples.py put into the incident, read from the main command's
+    output: the starboard thruster lost at 60 s, law (22) with MEDUSA's Δψ of about -90°, a
+    2 cm/s current setting East; and the fitted model predicts the time to the radius within
+    10 %. (test_replay holds the ±0.5 cm/s criterion of the current on incidents of its own.)"""
+    fault = float(re.search(r"^fault at ([\d.]+) s", text, re.M).group(1))
+    assert fault == pytest.approx(60.0, abs=0.2)
+    dpsi = float(re.search(r"^onboard controller: .*Δψ̂ = (-?[\d.]+)°", text, re.M).group(1))
+    assert dpsi == pytest.approx(-90.0, abs=2.0)
+    logged, predicted = map(float, re.search(r"^time to 10 m +(\d+) s +(\d+) s", text, re.M).groups())
+    assert predicted == pytest.approx(logged, rel=0.10)
+    n, e = map(float, re.search(r"current (-?[\d.]+) N (-?[\d.]+) E cm/s \(fitted", text).groups())
+    assert 1.0 < e < 3.0 and abs(n) < 1.0
 
 
 # --- 2. the model keeps its current; provenance ------------------------------------------
