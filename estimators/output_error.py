@@ -146,6 +146,8 @@ class _Problem:
         self.tt = p.t[idx] - p.t[idx[:, :1]]
         self.w = p.valid[idx].astype(float)
         self.inv_sigma = np.array([1 / p.sigma_pos, 1 / p.sigma_pos, 1 / p.sigma_psi])[None, :, None]
+        self._laws: dict[str, CommandLaw] = {}  # the logged commands shifted by a delay, by the delay's bits
+        self._last: tuple[bytes, np.ndarray] | None = None  # fun's last theta and path, for jac's base run
 
     def theta0(self, vp: VehicleParams, cur: tuple[float, float]) -> np.ndarray:
         logs = {n: math.log(abs(getattr(vp, n))) for n in FREE}
@@ -176,8 +178,16 @@ class _Problem:
         return G
 
     def model(self, th: np.ndarray) -> tuple[VehicleParams, CommandLaw]:
+        """The vehicle and the logged commands `th`'s delay late. The runs of a Jacobian but
+        one share a delay, so they share one law (and the simulator one copy of it)."""
         params, _, delay = self.unpack(th)
-        return params, CommandLaw(self.p.cmd_t - delay, self.p.cmd_ap, self.p.cmd_as)
+        key = delay.hex()
+        law = self._laws.get(key)
+        if law is None:
+            if len(self._laws) >= 8:
+                self._laws.clear()
+            law = self._laws[key] = CommandLaw(self.p.cmd_t - delay, self.p.cmd_ap, self.p.cmd_as)
+        return params, law
 
     def _batch(self, scenarios: list[Scenario], duration: float) -> np.ndarray:
         return simulate_batch(scenarios, duration, controller_rate=None, dt=min(0.1, self.p.dt),
@@ -199,24 +209,34 @@ class _Problem:
         return np.where(np.isfinite(r), r, 1e3)
 
     def fun(self, th):
-        return self.residuals_from(self.water_paths([th])[0], self.unpack(th)[1])
+        path = self.water_paths([th])[0]
+        self._last = (th.tobytes(), path)
+        return self.residuals_from(path, self.unpack(th)[1])
 
     def jac(self, th):
         """Forward differences, every perturbed run in one parallel batch (the current's
-        columns reuse the unperturbed run: it enters after the simulation)."""
+        columns reuse the unperturbed run: it enters after the simulation). The unperturbed
+        run is fun's last when that was at this theta (the optimiser asks for the Jacobian
+        where it has just evaluated the residuals): a run's path does not depend on the
+        batch it is simulated in."""
         steps = 1e-4 * np.maximum(1.0, np.abs(th))
         steps[-1] = 2e-3  # command delay [s]
         cur_i = range(th.size)[self.CURRENT]
         sim_i = [i for i in range(th.size) if i not in cur_i]
         eye = np.eye(th.size)
-        paths = self.water_paths([th] + [th + eye[i] * steps[i] for i in sim_i])
+        perturbed = [th + eye[i] * steps[i] for i in sim_i]
+        if self._last is not None and self._last[0] == th.tobytes():
+            base_path, paths = self._last[1], self.water_paths(perturbed)
+        else:
+            runs = self.water_paths([th] + perturbed)
+            base_path, paths = runs[0], runs[1:]
         cur = self.unpack(th)[1]
-        base = self.residuals_from(paths[0], cur)
+        base = self.residuals_from(base_path, cur)
         J = np.empty((base.size, th.size))
         for k, i in enumerate(sim_i):
-            J[:, i] = (self.residuals_from(paths[k + 1], cur) - base) / steps[i]
+            J[:, i] = (self.residuals_from(paths[k], cur) - base) / steps[i]
         for i in cur_i:
-            J[:, i] = (self.residuals_from(paths[0], self.unpack(th + eye[i] * steps[i])[1]) - base) / steps[i]
+            J[:, i] = (self.residuals_from(base_path, self.unpack(th + eye[i] * steps[i])[1]) - base) / steps[i]
         return np.where(np.isfinite(J), J, 0.0)
 
 

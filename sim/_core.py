@@ -399,12 +399,13 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
 @njit(cache=True, parallel=True)
 def run_batch(P, S0, T0, n_out, out_dt, dt, ctrl_dt, CUR,
               PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
-              cmd_t, cmd_ap, cmd_as, cmd_off, zeno_dwell, LAG, OUT, EV, SL, COUNTS):
-    """run_one over N scenarios in parallel; scenario i replays cmd[cmd_off[i]:cmd_off[i+1]]."""
+              cmd_t, cmd_ap, cmd_as, CMD, zeno_dwell, LAG, OUT, EV, SL, COUNTS):
+    """run_one over N scenarios in parallel; scenario i replays cmd[CMD[i, 0]:CMD[i, 1]]
+    (scenarios may share a range)."""
     n = P.shape[0]
     for i in prange(n):
-        a = cmd_off[i]
-        b = cmd_off[i + 1]
+        a = CMD[i, 0]
+        b = CMD[i, 1]
         res = run_one(P[i], S0[i], T0[i], n_out, out_dt, dt, ctrl_dt, CUR[i, 0], CUR[i, 1],
                       PRE_CODE[i], PRE_LP[i], FAULT[i], POST_CODE[i], POST_LP[i],
                       cmd_t[a:b], cmd_ap[a:b], cmd_as[a:b], zeno_dwell, LAG[i], OUT[i], EV[i], SL[i])

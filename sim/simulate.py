@@ -134,7 +134,13 @@ def simulate_batch(
     FAULT = np.empty(n)
     LAG = np.zeros(n)
     cmd_t, cmd_ap, cmd_as = [], [], []
-    cmd_off = np.zeros(n + 1, dtype=np.int64)
+    # scenario i replays the commands cmd[CMD[i, 0]:CMD[i, 1]]; scenarios that share a law
+    # object (a fit's segments, a Jacobian's perturbed runs) share its parts and one copy of
+    # its commands
+    CMD = np.zeros((n, 2), dtype=np.int64)
+    parts: dict[int, tuple] = {}
+    where: dict[int, tuple[int, int]] = {}
+    end = 0
     for i, sc in enumerate(scenarios):
         P[i] = sc.params.as_array()
         S0[i, :3] = sc.start
@@ -142,14 +148,18 @@ def simulate_batch(
         T0[i] = sc.t0
         CUR[i] = sc.current
         LAG[i] = sc.thrust_lag
-        PRE_CODE[i], PRE_LP[i], FAULT[i], POST_CODE[i], POST_LP[i], cmds = _law_parts(sc.law)
+        law_parts = parts.get(id(sc.law))
+        if law_parts is None:
+            law_parts = parts[id(sc.law)] = _law_parts(sc.law)
+        PRE_CODE[i], PRE_LP[i], FAULT[i], POST_CODE[i], POST_LP[i], cmds = law_parts
         if cmds is not None:
-            cmd_t.append(cmds.t)
-            cmd_ap.append(cmds.a_p)
-            cmd_as.append(cmds.a_s)
-            cmd_off[i + 1] = cmd_off[i] + cmds.t.size
-        else:
-            cmd_off[i + 1] = cmd_off[i]
+            if id(cmds) not in where:
+                cmd_t.append(cmds.t)
+                cmd_ap.append(cmds.a_p)
+                cmd_as.append(cmds.a_s)
+                where[id(cmds)] = (end, end + cmds.t.size)
+                end += cmds.t.size
+            CMD[i] = where[id(cmds)]
     if not np.all(np.isfinite(S0)) or not np.all(np.isfinite(CUR)):
         raise ValueError("start, initial velocity and current must be finite")
     if not np.all(np.isfinite(LAG)) or np.any(LAG < 0) or (np.any(LAG > 0) and ctrl_dt <= 0):
@@ -165,7 +175,7 @@ def simulate_batch(
     # result is the same under any schedule.
     with numba.parallel_chunksize(1):
         _core.run_batch(P, S0, T0, n_out, out_dt, h, ctrl_dt, CUR, PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
-                        cat(cmd_t), cat(cmd_ap), cat(cmd_as), cmd_off,
+                        cat(cmd_t), cat(cmd_ap), cat(cmd_as), CMD,
                         0.5 * h if zeno_dwell is None else float(zeno_dwell), LAG, OUT, EV, SL, COUNTS)
     return BatchResult(OUT, EV, COUNTS[:, 0], SL, COUNTS[:, 1], COUNTS[:, 2] != 0)
 
