@@ -63,11 +63,20 @@ def report(rows):
               f" axis err {r['axis_err']:+.2f}°  {t.rate:g} Hz  a0 {t.a0:g} Δa {t.da:g}  T {t.period:.1f} s  lag {t.thrust_lag:.2f} s  "
               f"bias {math.degrees(t.compass_bias):+.1f}°  GPS {t.gps_rate:g} Hz {t.gps_noise:.1f} m  "
               f"current {100 * math.hypot(*t.current):.1f} cm/s{' (circles)' if t.circle_s else ''}")
+    # what the output claims without a measured current: the truth lies in the interval widened
+    # on each side by the printed degrees per cm/s times the current's speed
+    inside = 0
     for r in unm:
         t, c = r["trial"], r["cal"]
         bound = c.to_json()["unmeasured_current_deg_per_cm_s"] * 100 * math.hypot(*t.current)
-        print(f"  unmeasured current {100 * math.hypot(*t.current):.1f} cm/s: err {r['err']:+.1f}°, the printed bound "
-              f"(per cm/s × speed) {bound:.1f}°")
+        lo, hi = (math.degrees(math.remainder(v - t.truth_dpsi, 2 * math.pi)) for v in c.delta_psi_ci)
+        ok = lo - bound <= 0 <= hi + bound
+        inside += ok
+        print(f"  unmeasured current {100 * math.hypot(*t.current):.1f} cm/s: err {r['err']:+.1f}°, interval "
+              f"{lo:+.1f} … {hi:+.1f}° about the truth, the printed bound (per cm/s × speed) ±{bound:.1f}°: "
+              f"{'inside' if ok else 'OUTSIDE'}")
+    if unm:
+        print(f"unmeasured currents: the truth inside the interval widened by the bound in {inside} of {len(unm)}")
 
 
 if __name__ == "__main__":

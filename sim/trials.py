@@ -105,6 +105,9 @@ def _settled_cycle(intervals: np.ndarray, most: int = 6) -> tuple[int, int]:
     return (0 if best[0] == intervals.size else best[0]), best[1]
 
 
+TRUTH_PERIODS = 480
+
+
 def random_trial(seed: int, current_kind: str | None = None) -> Trial:
     """One random trial. current_kind: 'none', 'measured' (a circle phase of 200-320 s
     measures it) or 'unmeasured' (a current and no such phase); random when None."""
@@ -154,7 +157,10 @@ def random_trial(seed: int, current_kind: str | None = None) -> Trial:
     parts.append(spiral.iloc[1:] if parts else spiral)
     truth = pd.concat(parts, ignore_index=True)
     truth.attrs["switch_events"] = spiral.attrs["switch_events"]
-    dpsi, vf, period = _truth(params, law, state, nu, t0, rate, 60 * lc.period, axis, bias, lag)
+    # 480 periods: a discrete controller's orbit can be quasi-periodic, its tick phase slipping
+    # through episodes of other periods (seed 47, 5 Hz: 60 periods of 34.6 s, then 25 of 33.8 s,
+    # Δψ 2° apart, and again); over 60 periods the truth was whichever episode the run ended in
+    dpsi, vf, period = _truth(params, law, state, nu, t0, rate, TRUTH_PERIODS * lc.period, axis, bias, lag)
     table = _as_logged(truth, rng, rate, bias, gps_rate, gps_noise, multipath, compass_noise)
     return Trial(seed, params, a0, da, rate, axis, bias, cur, circle_s, gps_rate, gps_noise, multipath, compass_noise,
                  dpsi, vf, period, table, thrust_lag=lag)
