@@ -56,6 +56,15 @@ def report(rows):
           f"interval covers {100 * np.mean([r['vf_cov'] for r in ok]):.0f} %")
     if cur:
         print(f"current interval covers the truth (N and E): {100 * np.mean(cur):.0f} % of {len(cur)}")
+    # the error against what the output claims: by the half-width of the printed interval
+    print("by the printed Δψ interval's half-width:")
+    for lo, hi in ((0.0, 1.5), (1.5, 3.0), (3.0, 180.0)):
+        sel = [r for r in ok if lo < math.degrees(r["cal"].delta_psi_ci[1] - r["cal"].delta_psi) <= hi]
+        if sel:
+            e = np.abs([r["err"] for r in sel])
+            print(f"  ±{lo:g} … {hi:g}°: {len(sel)} trials, error median {np.median(e):.2f}°, 90th pct "
+                  f"{np.percentile(e, 90):.2f}°, worst {e.max():.2f}°, covered {100 * np.mean([r['covered'] for r in sel]):.0f} %, "
+                  f"steady periods median {np.median([r['cal'].cycles for r in sel]):.0f}")
     print("worst five:")
     for r in sorted(ok, key=lambda r: -abs(r["err"]))[:5]:
         t = r["trial"]

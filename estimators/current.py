@@ -1,5 +1,6 @@
 """Ocean current from circling under a constant command: the circle is closed in the water, so
-the ground-track centroid of each whole turn drifts with the current."""
+the ground track is the water track, which the heading and a constant speed draw, plus the
+current times the time."""
 from __future__ import annotations
 
 import math
@@ -7,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .regression import LineFit, fit_drift, segment_centroids
+from .regression import LineFit
 
 
 @dataclass(frozen=True)
@@ -48,9 +49,24 @@ def constant_phases(t: np.ndarray, a_p: np.ndarray, a_s: np.ndarray | None, min_
 
 
 def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], settle_s: float = 15.0) -> Current | None:
-    """Fit the drift of per-turn centroids over every constant-command phase."""
-    mids, cx, cy, weights = [], [], [], []
-    spans = []
+    """The current from every constant-command phase of two whole turns or more, by dead
+    reckoning: under one command, once settled, the vehicle moves through the water at a
+    constant speed U and sideslip β along its heading ψ(t) (the compass's: a constant bias is
+    part of β), so its ground track is
+
+        p(t) = p0 + c (t - t̄) + U R(β) ∫ (cos ψ, sin ψ) dt,
+
+    linear in the start p0 and (U cos β, U sin β) of each phase and in the current c shared
+    by all. One least-squares fit of every position row (`_dead_reckoned`).
+
+    Before, the current was the drift of per-turn centroids. Over the circle phases of
+    sim.trials' seeds 0-59 (26) its error was 0.098 cm/s median and 0.211 at the 90th
+    percentile; dead reckoned, 0.063 and 0.100; on seeds 60-119 (29, not looked at while
+    writing this), 0.113 and 0.292 against 0.067 and 0.171. A turn's centroid counts its fixes
+    unevenly (1-2 Hz fixes against a 10-30 s turn) and its boundary from an interpolated
+    heading, and a phase of 3 turns left 1 degree of freedom; the fit uses each fix where it
+    was taken, with the heading between."""
+    blocks, turns = [], 0
     for i, j in phases:
         tt, xx, yy, pp = t[i:j], x[i:j], y[i:j], psi_unwrapped[i:j]
         keep = tt >= tt[0] + settle_s
@@ -60,44 +76,79 @@ def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], 
             continue
         tt, xx, yy, pp = tt[ok], xx[ok], yy[ok], pp[ok]
         direction = 1.0 if pp[-1] >= pp[0] else -1.0
-        k0 = math.ceil(direction * pp[0] / (2 * math.pi))
-        k1 = math.floor(direction * pp[-1] / (2 * math.pi))
-        if k1 - k0 < 2:
+        whole = math.floor(direction * pp[-1] / (2 * math.pi)) - math.ceil(direction * pp[0] / (2 * math.pi))
+        if whole < 2:  # the heading must turn for the current to part from the vehicle's own speed
             continue
-        bounds = np.interp(direction * 2 * math.pi * np.arange(k0, k1 + 1), direction * pp, tt)
-        c = segment_centroids(tt, xx, yy, bounds)
-        if c is None:
-            continue
-        mids.extend(c.mid)
-        cx.extend(c.x)
-        cy.extend(c.y)
-        spans.append((float(bounds[0]), float(bounds[-1])))
-        weights.extend([len(phases)] * len(c.mid))
-    if len(mids) < 3:
+        turns += whole
+        blocks.append((tt, xx, yy, pp))
+    if turns < 3:
         return None
-    # one line per phase would be exact; a common slope with per-phase offsets is the same
-    # drift: fit it with phase dummies
-    fx, fy = fit_drift(np.asarray(mids), np.asarray(cx), np.asarray(cy), groups=_groups(mids, spans))
-    # Beyond the centroids' scatter, a few turns after a change of command carry the
-    # vehicle's speed transient and 1 Hz fixes alias with the turn: over 32 simulated
-    # circle phases (tests/test_phases.py's vehicle) the errors were 1.4-1.7 times the
-    # scatter's standard error. An extra 0.4 mm/s (1 sd) is counted: with it the V_f
-    # intervals of 40 three-phase trials covered the truth in 94 %, and in 99 % of 40 others
-    # (seeds 40-79) that were not used to choose it; without it, in 88 %.
-    se_n, se_e = math.hypot(fx.se, CIRCLE_MODEL_SD), math.hypot(fy.se, CIRCLE_MODEL_SD)
-    return Current(fx.slope, fy.slope, se_n, se_e, len(mids), (spans[0][0], spans[-1][1]), df=fx.df)
+    return _dead_reckoned(blocks, turns)
+
+
+OUTLIER_SIGMAS = 4.0  # a position row this many robust sigmas off the fit is a multipath jump
+
+
+def _dead_reckoned(blocks, turns: int) -> Current | None:
+    """The fit of `current_from_circles` over blocks (t, x, y, unwrapped ψ), each phase's
+    rows. The rows that lie more than OUTLIER_SIGMAS robust sigmas off (multipath jumps,
+    which the canonical table spreads over the rows between their neighbours) are left out
+    and the fit repeated. The positions are fixes interpolated onto the rows, so the rows'
+    errors are correlated over a fix interval: the current's covariance is Newey-West
+    (Bartlett) over three fix intervals of rows, within each phase, and its degrees of
+    freedom are those of the fixes, not of the rows."""
+    from .outliers import fix_interval
+
+    k = len(blocks)
+    t_mid = float(np.mean(np.concatenate([b[0] for b in blocks])))
+    rows, rhs, which = [], [], []
+    for p, (tt, xx, yy, pp) in enumerate(blocks):
+        dt = np.diff(tt)
+        cs = np.r_[0.0, np.cumsum(0.5 * (np.cos(pp[1:]) + np.cos(pp[:-1])) * dt)]
+        sn = np.r_[0.0, np.cumsum(0.5 * (np.sin(pp[1:]) + np.sin(pp[:-1])) * dt)]
+        n = tt.size
+        # each row pair: (north, east) of one sample; unknowns c_n, c_e, then x0, y0, a, b per phase
+        A = np.zeros((n, 2, 2 + 4 * k))
+        A[:, 0, 0] = A[:, 1, 1] = tt - t_mid
+        A[:, 0, 2 + 4 * p] = A[:, 1, 3 + 4 * p] = 1.0
+        A[:, 0, 4 + 4 * p], A[:, 0, 5 + 4 * p] = cs, -sn
+        A[:, 1, 4 + 4 * p], A[:, 1, 5 + 4 * p] = sn, cs
+        rows.append(A)
+        rhs.append(np.column_stack([xx, yy]))
+        which.append(np.full(n, p))
+    A, b, which = np.concatenate(rows), np.concatenate(rhs), np.concatenate(which)
+    keep = np.ones(b.shape[0], bool)
+    for _ in range(6):
+        sol, *_ = np.linalg.lstsq(A[keep].reshape(-1, A.shape[2]), b[keep].ravel(), rcond=None)
+        res = b - A @ sol
+        sigma = 1.4826 * float(np.median(np.abs(res[keep])))
+        new = np.max(np.abs(res), axis=1) <= OUTLIER_SIGMAS * max(sigma, 1e-9)
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    X = A[keep]
+    r = res[keep]
+    w = which[keep]
+    scores = np.einsum("nij,ni->nj", X, r)  # each sample's north and east rows together
+    XtX_inv = np.linalg.pinv(np.einsum("nij,nik->jk", X, X))
+    fix_s = np.nanmedian([fix_interval(bl[0], bl[1]) for bl in blocks])
+    row_s = float(np.median(np.concatenate([np.diff(bl[0]) for bl in blocks])))
+    fix_s = fix_s if math.isfinite(fix_s) and fix_s > 0 else row_s
+    lags = int(math.ceil(3.0 * fix_s / max(row_s, 1e-9)))
+    S = scores.T @ scores
+    for lag in range(1, lags + 1):
+        same = w[lag:] == w[:-lag]  # lags within a phase only
+        G = scores[lag:][same].T @ scores[:-lag][same]
+        S += (1.0 - lag / (lags + 1.0)) * (G + G.T)
+    n_fixes = sum(float(bl[0][-1] - bl[0][0]) for bl in blocks) / fix_s + k
+    df = max(int(n_fixes) - X.shape[2], 1)
+    cov = XtX_inv @ S @ XtX_inv
+    se_n, se_e = (math.hypot(math.sqrt(max(cov[i, i], 0.0)), CIRCLE_MODEL_SD) for i in (0, 1))
+    span = (float(blocks[0][0][0]), float(blocks[-1][0][-1]))
+    return Current(float(sol[0]), float(sol[1]), se_n, se_e, turns, span, df=df)
 
 
 CIRCLE_MODEL_SD = 0.0004  # m/s
-
-
-def _groups(mids, spans) -> np.ndarray:
-    g = np.zeros(len(mids), dtype=int)
-    for k, (a, b) in enumerate(spans):
-        for i, m in enumerate(mids):
-            if a <= m <= b:
-                g[i] = k
-    return g
 
 
 __all__ = ["Current", "constant_phases", "current_from_circles", "LineFit"]
