@@ -241,8 +241,8 @@ def _drift(t, x, y, bounds, warnings):
     x, y, jumps = reject_multipath(t, x, y)
     replaced = have & ((x != x0) | (y != y0))
     if jumps:
-        warnings.append(f"{jumps} GPS fix(es) jumped by metres from the track (multipath) and were replaced by the "
-                        "local median path before averaging")
+        warnings.append(f"{jumps} GPS fix(es) jumped by metres from the track (multipath) and were left out "
+                        "(the track between the fixes either side stands in) before averaging")
     cent = segment_centroids(t, x, y, bounds)
     if cent is None or cent.mid.size < MIN_PERIODS:
         raise TooLittleData("too few periods with position coverage (GPS gaps); calibration needs 3")

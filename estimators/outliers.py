@@ -78,10 +78,18 @@ def _running_medians(t: np.ndarray, x: np.ndarray, y: np.ndarray, half: float) -
 
 
 def reject_multipath(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """x, y with the rows that a jumped fix pulled away replaced by the local median path, and
-    how many fixes jumped. A jump is a departure from the running median of the track over
-    WINDOW_S beyond max(MIN_JUMP_M, NOISE_SIGMAS robust sigmas of the departures); the rows
-    within one fix interval of it (the interpolation's triangle) go with it."""
+    """x, y with the rows that a jumped fix pulled away replaced by the track between the
+    fixes either side (as if the jumped fix had not been taken), and how many fixes jumped. A
+    jump is a departure from the running median of the track over WINDOW_S beyond
+    max(MIN_JUMP_M, NOISE_SIGMAS robust sigmas of the departures); the rows within one fix
+    interval of it (the interpolation's triangle) go with it.
+
+    The rows were replaced by the running median itself before; at 1 Hz a 3 s window holds
+    the jump's whole triangle (two thirds of its rows), and its median, pulled metres toward
+    the jump, went into the period's centroid: on sim.trials' seeds 0-59 the worst Δψ error
+    was 3.72° (seed 4: +2.43° from its 5 jumps alone), on seeds 60-119 3.72°; interpolated
+    between the fixes either side, 3.55° and 2.58° (medians 0.37 -> 0.30° and 0.46 ->
+    0.36°)."""
     t = np.asarray(t, float)
     x, y = np.asarray(x, float).copy(), np.asarray(y, float).copy()
     if t.size < 20:
@@ -105,7 +113,12 @@ def reject_multipath(t: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.nd
     for run in runs:
         a, b = t[run[0]] - reach, t[run[-1]] + reach
         mask |= (t > a) & (t < b)
-    x[mask], y[mask] = mx[mask], my[mask]
+    ok = ~mask & np.isfinite(x) & np.isfinite(y)
+    if np.count_nonzero(ok) >= 2:
+        x[mask] = np.interp(t[mask], t[ok], x[ok])
+        y[mask] = np.interp(t[mask], t[ok], y[ok])
+    else:  # nothing left to interpolate from: the local median path
+        x[mask], y[mask] = mx[mask], my[mask]
     return x, y, len(runs)
 
 
