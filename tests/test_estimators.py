@@ -357,6 +357,51 @@ def test_the_fix_interval_of_an_interpolated_track_and_of_a_smooth_one():
     assert fix_interval(t, 5.0 * np.sin(t / 7.0)) == pytest.approx(0.1, abs=0.005)
 
 
+def test_a_jumped_fix_is_replaced_by_the_track_between_its_neighbours():
+    """A straight track (0.5 m/s North) fixed every 1 s, interpolated onto 10 Hz rows, one fix
+    15 m off: the rows it pulled away are the line again, exactly (the fixes either side are
+    on it). The running median, which stood in for them before, holds at 1 Hz two thirds of
+    the jump's triangle in its 3 s window and left them metres off."""
+    from estimators.outliers import reject_multipath
+
+    t = np.arange(0.0, 120.0, 0.1)
+    tf = np.arange(0.0, 121.0, 1.0)
+    xf, yf = 0.5 * tf, np.zeros(tf.size)
+    xf[60] += 15.0 * math.cos(1.0)
+    yf[60] += 15.0 * math.sin(1.0)
+    x, y, jumps = reject_multipath(t, np.interp(t, tf, xf), np.interp(t, tf, yf))
+    assert jumps == 1
+    assert np.max(np.abs(x - 0.5 * t)) < 1e-9 and np.max(np.abs(y)) < 1e-9
+
+
+def test_the_current_of_circles_by_dead_reckoning_from_1_hz_fixes():
+    """Circles in the water at a constant speed and sideslip, under a current, a compass with
+    a 2° bias, 1 Hz fixes with 0.5 m of noise and one 12 m multipath jump, interpolated onto
+    10 Hz rows: the current within three of its standard errors, and those near what 1 Hz
+    fixes of 0.5 m can give over 300 s (sigma sqrt(12 / n) / T = 0.033 cm/s a component)."""
+    from estimators.current import current_from_circles
+
+    rng = np.random.default_rng(7)
+    c, U, beta, omega, bias = (0.012, -0.018), 0.35, math.radians(-8.0), 2 * math.pi / 25.0, math.radians(2.0)
+    t = np.arange(0.0, 315.0, 0.1)
+    psi = 0.3 + omega * t
+    # the water track of speed U along psi + beta, integrated exactly, plus the current's drift
+    xw = U * (np.sin(psi + beta) - math.sin(0.3 + beta)) / omega
+    yw = -U * (np.cos(psi + beta) - math.cos(0.3 + beta)) / omega
+    tf = np.arange(0.4, 315.0, 1.0)
+    xf = np.interp(tf, t, xw + c[0] * t) + rng.normal(0, 0.5, tf.size)
+    yf = np.interp(tf, t, yw + c[1] * t) + rng.normal(0, 0.5, tf.size)
+    xf[150] += 12.0
+    x, y = np.interp(t, tf, xf), np.interp(t, tf, yf)
+    compass = psi + bias + rng.normal(0, math.radians(1.0), t.size)
+    cur = current_from_circles(t, x, y, compass, [(0, t.size)])
+    # whole turns after the 15 s settling: psi from 4.07 to 79.45 rad passes 2 pi k for k = 1 ... 12
+    assert cur is not None and cur.turns == 11
+    for est, true, se in ((cur.n, c[0], cur.se_n), (cur.e, c[1], cur.se_e)):
+        assert abs(est - true) <= 3 * se, (est, true, se)
+        assert 0.0002 < se < 0.0008  # 0.33 mm/s from the fixes, with the 0.4 mm/s model term
+
+
 class _TwoBasins:
     """A least-squares problem in one parameter with minima near x = 1 and x = 4: residuals
     (x - 1)(x - 4) and a line through g(1) and g(4), so the two costs are about g(1)² and g(4)²."""
