@@ -217,14 +217,18 @@ def test_an_interrupted_batch_keeps_its_rows_and_resumes(tmp_path):
     out = tmp_path / "fits.parquet"
     proc = subprocess.Popen([sys.executable, "-m", "replay.cli", "batch", "fit", str(logs), "-o", str(out),
                              "--scheduler", "synchronous"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for _ in range(600):  # until the first fit is done
-        time.sleep(0.1)
-        if out.exists():
+    # interrupted as soon as the first fit's row is reported, while the second runs (waiting
+    # for the summary's first save instead raced the 5 s save cadence: fits of 2.5 s left it
+    # to the end, and the batch had finished when the signal came)
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if "1/3 done" in line:
             break
-    time.sleep(0.3)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "saved" in err
+    _, rest = proc.communicate(timeout=60)
+    err = "".join(seen) + rest
+    assert proc.returncode == 130 and "saved" in err, err
     done = len(pd.read_parquet(out))
     assert 1 <= done < 3
     res = run_cli("batch", "fit", logs, "-o", out, "--scheduler", "synchronous")
