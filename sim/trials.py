@@ -76,6 +76,12 @@ def _truth(params, law, state, nu, t0, rate, periods: float, axis: float, bias: 
     up = np.nonzero(mode > 0)[0]  # to the high command
     up = up[t[up] > t0 + 0.3 * (t[-1] - t0)]  # settled: the last 70 % of the run
     start, m = _settled_cycle(np.diff(t[up]))
+    if up.size - 1 - start < (up.size - 1) // 2:
+        # no cycle of up to 6 periods holds over half the settled run: the orbit is
+        # quasi-periodic (seed 28: four or five 9.2 s periods between 9.0 s ones), and the
+        # tail that repeats was its last few periods (5 of 340, Δψ 38.6° where the run
+        # drifts at 39.8°): the whole settled run, hundreds of periods, is the average
+        start, m = 0, 1
     up = up[start:]
     n = (up.size - 1) // m * m  # whole repeating units: a cycle of m switching periods (m = 2: a long
     i, j = int(up[0]), int(up[n])  # and a short one in turn) is measured from a unit's start to another's

@@ -105,3 +105,37 @@ def test_the_truth_is_measured_over_whole_units_of_the_settled_cycle():
     assert _settled_cycle(np.array([59.6, 59.6, 59.6, *pair])) == (3, 2)
     assert _settled_cycle(np.array([14.9] * 20)) == (0, 1)
     assert _settled_cycle(np.array([10.0, 30.0, 17.0, 41.0, 5.0, 22.0, 13.0])) == (0, 1)  # nothing repeats
+
+
+def test_a_quasi_periodic_orbit_is_measured_over_the_whole_settled_run():
+    """Seed 28's 5 Hz controller with a 0.22 s thrust lag switches at four or five 9.2 s periods
+    between 9.0 s ones, with no cycle of up to 6 periods: the repeating tail was its last 5
+    periods, and the truth their drift (Δψ 38.6° where the run drifts at 39.8°). The truth is
+    now the drift over the last 70 % of the long run, computed here again from the switches."""
+    import sim.trials as trials
+    from sim import simulate
+
+    seen = {}
+    real = trials._truth
+
+    def spy(*args):
+        seen["args"] = args
+        return real(*args)
+
+    trials._truth = spy
+    try:
+        tr = trials.random_trial(28)
+    finally:
+        trials._truth = real
+    params, law, state, nu, t0, rate, duration, axis, _bias, lag = seen["args"]
+    run = simulate(params, law, start=state, nu0=nu, duration=duration, t0=t0, controller_rate=rate,
+                   output_rate=5.0, thrust_lag=lag)
+    ev = run.attrs["switch_events"]
+    t, x, y, mode = (np.asarray(ev[k], float) for k in ("t", "x", "y", "mode"))
+    up = np.nonzero(mode > 0)[0]
+    up = up[t[up] > t0 + 0.3 * (t[-1] - t0)]
+    assert len(set(np.round(np.diff(t[up]), 1))) == 2 and up.size > 300  # 9.0 and 9.2 s, quasi-periodic
+    i, j = up[0], up[-1]
+    course = math.remainder(math.atan2(y[j] - y[i], x[j] - x[i]) - axis, 2 * math.pi)
+    assert abs(math.degrees(math.remainder(tr.truth_dpsi - course, 2 * math.pi))) < 1e-9
+    assert tr.period == pytest.approx((t[j] - t[i]) / (up.size - 1), rel=1e-12)
