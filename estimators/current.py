@@ -91,61 +91,78 @@ OUTLIER_SIGMAS = 4.0  # a position row this many robust sigmas off the fit is a 
 
 def _dead_reckoned(blocks, turns: int) -> Current | None:
     """The fit of `current_from_circles` over blocks (t, x, y, unwrapped ψ), each phase's
-    rows. The rows that lie more than OUTLIER_SIGMAS robust sigmas off (multipath jumps,
-    which the canonical table spreads over the rows between their neighbours) are left out
-    and the fit repeated. The positions are fixes interpolated onto the rows, so the rows'
-    errors are correlated over a fix interval: the current's covariance is Newey-West
-    (Bartlett) over three fix intervals of rows, within each phase, and its degrees of
-    freedom are those of the fixes, not of the rows."""
+    rows. Each phase's own unknowns (start, U cos β, U sin β) are projected out of its rows
+    (Frisch-Waugh: the same least squares), so memory is a few columns of the rows, whatever
+    the number of phases. The rows that lie more than OUTLIER_SIGMAS robust sigmas off
+    (multipath jumps, which the canonical table spreads over the rows between their
+    neighbours) are left out and the fit repeated. The positions are fixes interpolated onto
+    the rows, so the rows' errors are correlated within a fix interval: the current's
+    covariance sums the scores over each fix interval and takes a Newey-West (Bartlett, 3
+    lags) over those sums, within each phase; its degrees of freedom are those of the fixes."""
     from .outliers import fix_interval
 
-    k = len(blocks)
-    t_mid = float(np.mean(np.concatenate([b[0] for b in blocks])))
-    rows, rhs, which = [], [], []
-    for p, (tt, xx, yy, pp) in enumerate(blocks):
-        dt = np.diff(tt)
-        cs = np.r_[0.0, np.cumsum(0.5 * (np.cos(pp[1:]) + np.cos(pp[:-1])) * dt)]
-        sn = np.r_[0.0, np.cumsum(0.5 * (np.sin(pp[1:]) + np.sin(pp[:-1])) * dt)]
-        n = tt.size
-        # each row pair: (north, east) of one sample; unknowns c_n, c_e, then x0, y0, a, b per phase
-        A = np.zeros((n, 2, 2 + 4 * k))
-        A[:, 0, 0] = A[:, 1, 1] = tt - t_mid
-        A[:, 0, 2 + 4 * p] = A[:, 1, 3 + 4 * p] = 1.0
-        A[:, 0, 4 + 4 * p], A[:, 0, 5 + 4 * p] = cs, -sn
-        A[:, 1, 4 + 4 * p], A[:, 1, 5 + 4 * p] = sn, cs
-        rows.append(A)
-        rhs.append(np.column_stack([xx, yy]))
-        which.append(np.full(n, p))
-    A, b, which = np.concatenate(rows), np.concatenate(rhs), np.concatenate(which)
-    keep = np.ones(b.shape[0], bool)
+    t_mid = float(np.mean(np.concatenate([bl[0] for bl in blocks])))
+    designs = [_phase_design(tt, pp, t_mid) for tt, _, _, pp in blocks]
+    obs = [np.column_stack([xx, yy]) for _, xx, yy, _ in blocks]
+    keep = [np.ones(tt.size, bool) for tt, _, _, _ in blocks]
     for _ in range(6):
-        sol, *_ = np.linalg.lstsq(A[keep].reshape(-1, A.shape[2]), b[keep].ravel(), rcond=None)
-        res = b - A @ sol
-        sigma = 1.4826 * float(np.median(np.abs(res[keep])))
-        new = np.max(np.abs(res), axis=1) <= OUTLIER_SIGMAS * max(sigma, 1e-9)
-        if np.array_equal(new, keep):
+        parts = [_projected(L, G, ob, k) for (L, G), ob, k in zip(designs, obs, keep)]
+        gtg = sum(gt.T @ gt for gt, _, _ in parts)
+        c = np.linalg.solve(gtg, sum(gt.T @ bt for gt, bt, _ in parts))
+        # every row's residual under the phase's own unknowns at this current
+        res = [ob - np.einsum("nij,j->ni", L, coef[:, 2] - coef[:, :2] @ c) - np.einsum("nij,j->ni", G, c)
+               for (L, G), ob, (_, _, coef) in zip(designs, obs, parts)]
+        sigma = 1.4826 * float(np.median(np.abs(np.concatenate([r[k] for r, k in zip(res, keep)]))))
+        new = [np.max(np.abs(r), axis=1) <= OUTLIER_SIGMAS * max(sigma, 1e-9) for r in res]
+        if all(np.array_equal(a, b) for a, b in zip(new, keep)):
             break
         keep = new
-    X = A[keep]
-    r = res[keep]
-    w = which[keep]
-    scores = np.einsum("nij,ni->nj", X, r)  # each sample's north and east rows together
-    XtX_inv = np.linalg.pinv(np.einsum("nij,nik->jk", X, X))
-    fix_s = np.nanmedian([fix_interval(bl[0], bl[1]) for bl in blocks])
+    fix_s = float(np.nanmedian([fix_interval(bl[0], bl[1]) for bl in blocks]))
     row_s = float(np.median(np.concatenate([np.diff(bl[0]) for bl in blocks])))
     fix_s = fix_s if math.isfinite(fix_s) and fix_s > 0 else row_s
-    lags = int(math.ceil(3.0 * fix_s / max(row_s, 1e-9)))
-    S = scores.T @ scores
-    for lag in range(1, lags + 1):
-        same = w[lag:] == w[:-lag]  # lags within a phase only
-        G = scores[lag:][same].T @ scores[:-lag][same]
-        S += (1.0 - lag / (lags + 1.0)) * (G + G.T)
-    n_fixes = sum(float(bl[0][-1] - bl[0][0]) for bl in blocks) / fix_s + k
-    df = max(int(n_fixes) - X.shape[2], 1)
-    cov = XtX_inv @ S @ XtX_inv
+    meat = np.zeros((2, 2))
+    for (tt, _, _, _), (gt, bt, _), k in zip(blocks, parts, keep):
+        scores = (gt * (bt - gt @ c)[:, None]).reshape(-1, 2, 2).sum(axis=1)  # a row's N and E together
+        bins = np.floor((tt[k] - tt[0]) / fix_s).astype(np.int64)
+        per_fix = np.zeros((int(bins[-1]) + 1 if bins.size else 0, 2))
+        np.add.at(per_fix, bins, scores)
+        meat += per_fix.T @ per_fix
+        for lag in (1, 2, 3):
+            if per_fix.shape[0] > lag:
+                g = per_fix[lag:].T @ per_fix[:-lag]
+                meat += (1.0 - lag / 4.0) * (g + g.T)
+    bread = np.linalg.inv(gtg)
+    cov = bread @ meat @ bread
+    n_fixes = sum(float(bl[0][-1] - bl[0][0]) for bl in blocks) / fix_s + len(blocks)
+    df = max(int(n_fixes) - 2 - 4 * len(blocks), 1)
     se_n, se_e = (math.hypot(math.sqrt(max(cov[i, i], 0.0)), CIRCLE_MODEL_SD) for i in (0, 1))
     span = (float(blocks[0][0][0]), float(blocks[-1][0][-1]))
-    return Current(float(sol[0]), float(sol[1]), se_n, se_e, turns, span, df=df)
+    return Current(float(c[0]), float(c[1]), se_n, se_e, turns, span, df=df)
+
+
+def _phase_design(tt, pp, t_mid):
+    """(L, G): a phase's rows (n, 2 equations, unknowns) for its own unknowns (x0, y0,
+    U cos β, U sin β) and for the current (c_n, c_e)."""
+    dt = np.diff(tt)
+    cs = np.r_[0.0, np.cumsum(0.5 * (np.cos(pp[1:]) + np.cos(pp[:-1])) * dt)]
+    sn = np.r_[0.0, np.cumsum(0.5 * (np.sin(pp[1:]) + np.sin(pp[:-1])) * dt)]
+    L = np.zeros((tt.size, 2, 4))
+    L[:, 0, 0] = L[:, 1, 1] = 1.0
+    L[:, 0, 2], L[:, 0, 3], L[:, 1, 2], L[:, 1, 3] = cs, -sn, sn, cs
+    G = np.zeros((tt.size, 2, 2))
+    G[:, 0, 0] = G[:, 1, 1] = tt - t_mid
+    return L, G
+
+
+def _projected(L, G, ob, keep):
+    """The kept rows' current columns and observations with the phase's own unknowns
+    projected out, and the coefficients of that projection (4 x 3: of G's two columns and
+    of the observations)."""
+    Lk, Gk, bk = L[keep].reshape(-1, 4), G[keep].reshape(-1, 2), ob[keep].reshape(-1)
+    M = np.column_stack([Gk, bk])
+    coef, *_ = np.linalg.lstsq(Lk, M, rcond=None)
+    M = M - Lk @ coef
+    return M[:, :2], M[:, 2], coef
 
 
 CIRCLE_MODEL_SD = 0.0004  # m/s

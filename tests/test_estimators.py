@@ -402,6 +402,34 @@ def test_the_current_of_circles_by_dead_reckoning_from_1_hz_fixes():
         assert 0.0002 < se < 0.0008  # 0.33 mm/s from the fixes, with the 0.4 mm/s model term
 
 
+def test_the_current_of_many_phases_takes_memory_of_the_rows_not_rows_times_phases():
+    """60 constant-command phases over 200,000 rows (a long log that changes its command every
+    5 minutes): each phase's own unknowns are projected out of its rows, so the fit holds a few
+    columns of them. One design matrix over all phases' unknowns was 775 MB here (a 16 h log of
+    96 such phases: 3.5 GB). The current is still what the track drifts at."""
+    import tracemalloc
+
+    from estimators.current import constant_phases, current_from_circles
+
+    n = 200_000
+    t = np.arange(n) * 0.1
+    omega = 2 * math.pi / 25.0
+    psi = 0.3 + omega * t
+    rng = np.random.default_rng(1)
+    x = 0.35 * np.sin(psi) / omega + 0.01 * t + rng.normal(0, 0.5, n)
+    y = -0.35 * np.cos(psi) / omega - 0.02 * t + rng.normal(0, 0.5, n)
+    phases = constant_phases(t, 40 + 10 * ((t // 300) % 2), np.zeros(n))
+    assert len(phases) > 60
+    tracemalloc.start()
+    try:
+        cur = current_from_circles(t, x, y, psi, phases)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 2**20, peak / 2**20
+    assert abs(cur.n - 0.01) < 3 * cur.se_n and abs(cur.e + 0.02) < 3 * cur.se_e
+
+
 class _TwoBasins:
     """A least-squares problem in one parameter with minima near x = 1 and x = 4: residuals
     (x - 1)(x - 4) and a line through g(1) and g(4), so the two costs are about g(1)² and g(4)²."""
