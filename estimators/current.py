@@ -108,6 +108,8 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     for _ in range(6):
         parts = [_projected(L, G, ob, k) for (L, G), ob, k in zip(designs, obs, keep)]
         gtg = sum(gt.T @ gt for gt, _, _ in parts)
+        if not np.linalg.cond(gtg) < 1e12:  # nothing left that parts the current from the circles
+            return None
         c = np.linalg.solve(gtg, sum(gt.T @ bt for gt, bt, _ in parts))
         # every row's residual under the phase's own unknowns at this current
         res = [ob - np.einsum("nij,j->ni", L, coef[:, 2] - coef[:, :2] @ c) - np.einsum("nij,j->ni", G, c)
