@@ -69,18 +69,26 @@ def current_from_circles(t, x, y, psi_unwrapped, phases: list[tuple[int, int]], 
     blocks, turns = [], 0
     for i, j in phases:
         tt, xx, yy, pp = t[i:j], x[i:j], y[i:j], psi_unwrapped[i:j]
-        keep = tt >= tt[0] + settle_s
+        keep = (tt >= tt[0] + settle_s) & np.isfinite(pp)
         tt, xx, yy, pp = tt[keep], xx[keep], yy[keep], pp[keep]
-        ok = np.isfinite(pp) & np.isfinite(xx) & np.isfinite(yy)
+        if tt.size < 2:
+            continue
+        # the water track from every heading row, positions or not: across a GPS gap the
+        # heading still turns (a 63 s gap in 300 s of circles, integrated from its two ends,
+        # put the current 13.6 standard errors off)
+        dt = np.diff(tt)
+        cs = np.r_[0.0, np.cumsum(0.5 * (np.cos(pp[1:]) + np.cos(pp[:-1])) * dt)]
+        sn = np.r_[0.0, np.cumsum(0.5 * (np.sin(pp[1:]) + np.sin(pp[:-1])) * dt)]
+        ok = np.isfinite(xx) & np.isfinite(yy)
         if np.count_nonzero(ok) < 10:
             continue
-        tt, xx, yy, pp = tt[ok], xx[ok], yy[ok], pp[ok]
+        tt, xx, yy, pp, cs, sn = tt[ok], xx[ok], yy[ok], pp[ok], cs[ok], sn[ok]
         direction = 1.0 if pp[-1] >= pp[0] else -1.0
         whole = math.floor(direction * pp[-1] / (2 * math.pi)) - math.ceil(direction * pp[0] / (2 * math.pi))
         if whole < 2:  # the heading must turn for the current to part from the vehicle's own speed
             continue
         turns += whole
-        blocks.append((tt, xx, yy, pp))
+        blocks.append((tt, xx, yy, cs, sn))
     if turns < 3:
         return None
     return _dead_reckoned(blocks, turns)
@@ -90,8 +98,8 @@ OUTLIER_SIGMAS = 4.0  # a position row this many robust sigmas off the fit is a 
 
 
 def _dead_reckoned(blocks, turns: int) -> Current | None:
-    """The fit of `current_from_circles` over blocks (t, x, y, unwrapped ψ), each phase's
-    rows. Each phase's own unknowns (start, U cos β, U sin β) are projected out of its rows
+    """The fit of `current_from_circles` over blocks (t, x, y, ∫cos ψ dt, ∫sin ψ dt), each
+    phase's rows with a position. Each phase's own unknowns (start, U cos β, U sin β) are projected out of its rows
     (Frisch-Waugh: the same least squares), so memory is a few columns of the rows, whatever
     the number of phases. The rows that lie more than OUTLIER_SIGMAS robust sigmas off
     (multipath jumps, which the canonical table spreads over the rows between their
@@ -102,9 +110,9 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     from .outliers import fix_interval
 
     t_mid = float(np.mean(np.concatenate([bl[0] for bl in blocks])))
-    designs = [_phase_design(tt, pp, t_mid) for tt, _, _, pp in blocks]
-    obs = [np.column_stack([xx, yy]) for _, xx, yy, _ in blocks]
-    keep = [np.ones(tt.size, bool) for tt, _, _, _ in blocks]
+    designs = [_phase_design(tt, cs, sn, t_mid) for tt, _, _, cs, sn in blocks]
+    obs = [np.column_stack([xx, yy]) for _, xx, yy, _, _ in blocks]
+    keep = [np.ones(bl[0].size, bool) for bl in blocks]
     for _ in range(6):
         parts = [_projected(L, G, ob, k) for (L, G), ob, k in zip(designs, obs, keep)]
         gtg = sum(gt.T @ gt for gt, _, _ in parts)
@@ -123,7 +131,7 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     row_s = float(np.median(np.concatenate([np.diff(bl[0]) for bl in blocks])))
     fix_s = fix_s if math.isfinite(fix_s) and fix_s > 0 else row_s
     meat = np.zeros((2, 2))
-    for (tt, _, _, _), (gt, bt, _), k in zip(blocks, parts, keep):
+    for (tt, *_), (gt, bt, _), k in zip(blocks, parts, keep):
         scores = (gt * (bt - gt @ c)[:, None]).reshape(-1, 2, 2).sum(axis=1)  # a row's N and E together
         bins = np.floor((tt[k] - tt[0]) / fix_s).astype(np.int64)
         per_fix = np.zeros((int(bins[-1]) + 1 if bins.size else 0, 2))
@@ -142,12 +150,10 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     return Current(float(c[0]), float(c[1]), se_n, se_e, turns, span, df=df)
 
 
-def _phase_design(tt, pp, t_mid):
+def _phase_design(tt, cs, sn, t_mid):
     """(L, G): a phase's rows (n, 2 equations, unknowns) for its own unknowns (x0, y0,
-    U cos β, U sin β) and for the current (c_n, c_e)."""
-    dt = np.diff(tt)
-    cs = np.r_[0.0, np.cumsum(0.5 * (np.cos(pp[1:]) + np.cos(pp[:-1])) * dt)]
-    sn = np.r_[0.0, np.cumsum(0.5 * (np.sin(pp[1:]) + np.sin(pp[:-1])) * dt)]
+    U cos β, U sin β) and for the current (c_n, c_e); cs, sn: the integrals of cos ψ and
+    sin ψ since the phase's first row."""
     L = np.zeros((tt.size, 2, 4))
     L[:, 0, 0] = L[:, 1, 1] = 1.0
     L[:, 0, 2], L[:, 0, 3], L[:, 1, 2], L[:, 1, 3] = cs, -sn, sn, cs

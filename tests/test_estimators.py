@@ -400,6 +400,12 @@ def test_the_current_of_circles_by_dead_reckoning_from_1_hz_fixes():
     for est, true, se in ((cur.n, c[0], cur.se_n), (cur.e, c[1], cur.se_e)):
         assert abs(est - true) <= 3 * se, (est, true, se)
         assert 0.0002 < se < 0.0008  # 0.33 mm/s from the fixes, with the 0.4 mm/s model term
+    # a 63 s GPS gap: the heading turns on through it, and the water track with it (integrated
+    # from the gap's two ends instead, the current was 13.6 standard errors off)
+    gap = (t > 100.0) & (t < 163.0)
+    cut = current_from_circles(t, np.where(gap, np.nan, x), np.where(gap, np.nan, y), compass, [(0, t.size)])
+    for est, true, se in ((cut.n, c[0], cut.se_n), (cut.e, c[1], cut.se_e)):
+        assert abs(est - true) <= 2 * se, (est, true, se)
 
 
 def test_the_current_of_many_phases_takes_memory_of_the_rows_not_rows_times_phases():
