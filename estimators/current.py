@@ -99,9 +99,9 @@ OUTLIER_SIGMAS = 4.0  # a position row this many robust sigmas off the fit is a 
 
 def _dead_reckoned(blocks, turns: int) -> Current | None:
     """The fit of `current_from_circles` over blocks (t, x, y, ∫cos ψ dt, ∫sin ψ dt), each
-    phase's rows with a position. Each phase's own unknowns (start, U cos β, U sin β) are projected out of its rows
-    (Frisch-Waugh: the same least squares), so memory is a few columns of the rows, whatever
-    the number of phases. The rows that lie more than OUTLIER_SIGMAS robust sigmas off
+    phase's rows with a position. Each phase's own unknowns (start, U cos β, U sin β) are
+    projected out of its rows (Frisch-Waugh: the same least squares), so memory is a few
+    columns of the rows, whatever the number of phases. The rows that lie more than OUTLIER_SIGMAS robust sigmas off
     (multipath jumps, which the canonical table spreads over the rows between their
     neighbours) are left out and the fit repeated. The positions are fixes interpolated onto
     the rows, so the rows' errors are correlated within a fix interval: the current's
@@ -113,7 +113,7 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     designs = [_phase_design(tt, cs, sn, t_mid) for tt, _, _, cs, sn in blocks]
     obs = [np.column_stack([xx, yy]) for _, xx, yy, _, _ in blocks]
     keep = [np.ones(bl[0].size, bool) for bl in blocks]
-    for _ in range(6):
+    for rounds in range(6, 0, -1):
         parts = [_projected(L, G, ob, k) for (L, G), ob, k in zip(designs, obs, keep)]
         gtg = sum(gt.T @ gt for gt, _, _ in parts)
         if not np.linalg.cond(gtg) < 1e12:  # nothing left that parts the current from the circles
@@ -124,8 +124,8 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
                for (L, G), ob, (_, _, coef) in zip(designs, obs, parts)]
         sigma = 1.4826 * float(np.median(np.abs(np.concatenate([r[k] for r, k in zip(res, keep)]))))
         new = [np.max(np.abs(r), axis=1) <= OUTLIER_SIGMAS * max(sigma, 1e-9) for r in res]
-        if all(np.array_equal(a, b) for a, b in zip(new, keep)):
-            break
+        if rounds == 1 or all(np.array_equal(a, b) for a, b in zip(new, keep)):
+            break  # (the last round's rows are the ones its fit used)
         keep = new
     fix_s = float(np.nanmedian([fix_interval(bl[0], bl[1]) for bl in blocks]))
     row_s = float(np.median(np.concatenate([np.diff(bl[0]) for bl in blocks])))

@@ -436,6 +436,23 @@ def test_the_current_of_many_phases_takes_memory_of_the_rows_not_rows_times_phas
     assert abs(cur.n - 0.01) < 3 * cur.se_n and abs(cur.e + 0.02) < 3 * cur.se_e
 
 
+def test_the_current_fit_ends_on_the_rows_it_used_when_the_rejection_does_not_settle(monkeypatch):
+    """Rows that keep moving in and out of the multipath rejection (forced here by a threshold
+    of 0.7 sigma) for all its rounds: the last fit's rows are the ones its covariance uses.
+    Before, the covariance took the next round's rows and raised a shape error."""
+    import estimators.current as current
+
+    monkeypatch.setattr(current, "OUTLIER_SIGMAS", 0.7)
+    omega = 2 * math.pi / 25.0
+    t = np.arange(0.0, 300.0, 0.1)
+    psi = 0.3 + omega * t
+    rng = np.random.default_rng(0)
+    x = 0.35 * np.sin(psi) / omega + 0.01 * t + rng.normal(0, 0.5, t.size)
+    y = -0.35 * np.cos(psi) / omega + rng.normal(0, 0.5, t.size)
+    cur = current.current_from_circles(t, x, y, psi, [(0, t.size)])
+    assert cur is not None and math.isfinite(cur.n) and math.isfinite(cur.se_n) and abs(cur.n - 0.01) < 0.005
+
+
 class _TwoBasins:
     """A least-squares problem in one parameter with minima near x = 1 and x = 4: residuals
     (x - 1)(x - 4) and a line through g(1) and g(4), so the two costs are about g(1)² and g(4)²."""
