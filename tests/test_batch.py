@@ -409,15 +409,15 @@ def test_same_named_logs_and_dash_names_each_get_their_own_outputs(tmp_path):
 @pytest.mark.slow
 def test_uploads_are_streamed_to_the_cluster_a_window_at_a_time(tmp_path):
     """Before: every log's bytes were read and submitted at once (ten 200 MB uploads held
-    5.1 GB). Now the uploads in flight stay within twice --upload-limit: with six 24 MiB
-    logs and a 32 MiB limit, at most two run at a time, and every row is still made."""
+    5.1 GB). Now the uploads in flight stay within twice --upload-limit: with six 3.6 MiB
+    logs and a 4 MiB limit, at most two run at a time, and every row is still made."""
     logs = tmp_path / "big"
     logs.mkdir()
     body = (SAMPLES / "trial.csv").read_bytes()
-    for k in range(6):  # the same trial with 24 MiB of blank lines (which a CSV reader skips)
-        (logs / f"trial_{k}.csv").write_bytes(body + b"\n" * ((24 << 20) + k))
+    for k in range(6):  # the same trial with 3 MiB of blank lines (which a CSV reader skips)
+        (logs / f"trial_{k}.csv").write_bytes(body + b"\n" * ((3 << 20) + k))
     out = tmp_path / "up.parquet"
-    res = run_cli("batch", "calibrate", logs, "-o", out, "--upload", "--upload-limit", "32MiB", "--workers", "2")
+    res = run_cli("batch", "calibrate", logs, "-o", out, "--upload", "--upload-limit", "4MiB", "--workers", "2")
     assert res.returncode == 0, res.stderr
     running = [int(m) for m in re.findall(r"(\d+) running", res.stderr)]
     assert len(running) == 6 and max(running) <= 2, res.stderr  # before: 5 pending after the first row
