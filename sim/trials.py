@@ -76,12 +76,6 @@ def _truth(params, law, state, nu, t0, rate, periods: float, axis: float, bias: 
     up = np.nonzero(mode > 0)[0]  # to the high command
     up = up[t[up] > t0 + 0.3 * (t[-1] - t0)]  # settled: the last 70 % of the run
     start, m = _settled_cycle(np.diff(t[up]))
-    if up.size - 1 - start < (up.size - 1) // 2:
-        # no cycle of up to 6 periods holds over half the settled run: the orbit is
-        # quasi-periodic (seed 28: four or five 9.2 s periods between 9.0 s ones), and the
-        # tail that repeats was its last few periods (5 of 340, Δψ 38.6° where the run
-        # drifts at 39.8°): the whole settled run, hundreds of periods, is the average
-        start, m = 0, 1
     up = up[start:]
     n = (up.size - 1) // m * m  # whole repeating units: a cycle of m switching periods (m = 2: a long
     i, j = int(up[0]), int(up[n])  # and a short one in turn) is measured from a unit's start to another's
@@ -96,7 +90,12 @@ def _settled_cycle(intervals: np.ndarray, most: int = 6) -> tuple[int, int]:
     between up-switches that repeats every m switching periods (to 2 % of a period), the
     smallest m of the longest. A vehicle can take a while to settle (a run of 60 s periods
     before a 26 s / 34 s pair sets in), and a cycle of two unequal periods measured over an
-    odd number of them puts the truth's drift direction degrees off."""
+    odd number of them puts the truth's drift direction degrees off.
+
+    A tail shorter than half the intervals is no settled cycle: the orbit is quasi-periodic
+    (seed 28: four or five 9.2 s periods between 9.0 s ones), and the tail that repeated was
+    its last few periods (5 of 340, Δψ 38.6° where the run drifts at 39.8°). Then, as when
+    nothing repeats, everything with m = 1: over hundreds of periods that is the average."""
     tol = 0.02 * float(np.median(intervals))
     best = (intervals.size, 1)  # (start of the tail, m); nothing repeats: everything, m = 1
     for m in range(1, most + 1):
@@ -108,7 +107,9 @@ def _settled_cycle(intervals: np.ndarray, most: int = 6) -> tuple[int, int]:
             k -= 1
         if same.size - k >= 3 * m and k < best[0]:
             best = (k, m)
-    return (0 if best[0] == intervals.size else best[0]), best[1]
+    if best[0] == intervals.size or intervals.size - best[0] < intervals.size // 2:
+        return 0, 1
+    return best
 
 
 TRUTH_PERIODS = 480
