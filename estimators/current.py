@@ -101,9 +101,9 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     """The fit of `current_from_circles` over blocks (t, x, y, ∫cos ψ dt, ∫sin ψ dt), each
     phase's rows with a position. Each phase's own unknowns (start, U cos β, U sin β) are
     projected out of its rows (Frisch-Waugh: the same least squares), so memory is a few
-    columns of the rows, whatever the number of phases. The rows that lie more than OUTLIER_SIGMAS robust sigmas off
-    (multipath jumps, which the canonical table spreads over the rows between their
-    neighbours) are left out and the fit repeated. The positions are fixes interpolated onto
+    columns of the rows, whatever the number of phases. The rows that lie more than
+    OUTLIER_SIGMAS robust sigmas off (multipath jumps, which the canonical table spreads over
+    the rows between their neighbours) are left out and the fit repeated. The positions are fixes interpolated onto
     the rows, so the rows' errors are correlated within a fix interval: the current's
     covariance sums the scores over each fix interval and takes a Newey-West (Bartlett, 3
     lags) over those sums, within each phase; its degrees of freedom are those of the fixes."""
@@ -131,8 +131,9 @@ def _dead_reckoned(blocks, turns: int) -> Current | None:
     row_s = float(np.median(np.concatenate([np.diff(bl[0]) for bl in blocks])))
     fix_s = fix_s if math.isfinite(fix_s) and fix_s > 0 else row_s
     meat = np.zeros((2, 2))
-    for (tt, *_), (gt, bt, _), k in zip(blocks, parts, keep):
-        scores = (gt * (bt - gt @ c)[:, None]).reshape(-1, 2, 2).sum(axis=1)  # a row's N and E together
+    for (tt, *_), (gt, _, _), r, k in zip(blocks, parts, res, keep):
+        # a row's N and E together; the kept rows' residuals are the projected ones (Frisch-Waugh)
+        scores = (gt * r[k].reshape(-1, 1)).reshape(-1, 2, 2).sum(axis=1)
         bins = np.floor((tt[k] - tt[0]) / fix_s).astype(np.int64)
         per_fix = np.zeros((int(bins[-1]) + 1 if bins.size else 0, 2))
         np.add.at(per_fix, bins, scores)

@@ -408,6 +408,18 @@ def test_the_current_of_circles_by_dead_reckoning_from_1_hz_fixes():
         assert abs(est - true) <= 2 * se, (est, true, se)
 
 
+def _circling(n: int, current: tuple[float, float], seed: int):
+    """n rows at 10 Hz of circles in the water at 0.35 m/s, one turn every 25 s (no sideslip),
+    under `current` [m/s], with 0.5 m of white noise on every row: (t, x, y, psi)."""
+    omega = 2 * math.pi / 25.0
+    t = np.arange(n) * 0.1
+    psi = 0.3 + omega * t
+    rng = np.random.default_rng(seed)
+    x = 0.35 * np.sin(psi) / omega + current[0] * t + rng.normal(0, 0.5, n)
+    y = -0.35 * np.cos(psi) / omega + current[1] * t + rng.normal(0, 0.5, n)
+    return t, x, y, psi
+
+
 def test_the_current_of_many_phases_takes_memory_of_the_rows_not_rows_times_phases():
     """60 constant-command phases over 200,000 rows (a long log that changes its command every
     5 minutes): each phase's own unknowns are projected out of its rows, so the fit holds a few
@@ -417,14 +429,8 @@ def test_the_current_of_many_phases_takes_memory_of_the_rows_not_rows_times_phas
 
     from estimators.current import constant_phases, current_from_circles
 
-    n = 200_000
-    t = np.arange(n) * 0.1
-    omega = 2 * math.pi / 25.0
-    psi = 0.3 + omega * t
-    rng = np.random.default_rng(1)
-    x = 0.35 * np.sin(psi) / omega + 0.01 * t + rng.normal(0, 0.5, n)
-    y = -0.35 * np.cos(psi) / omega - 0.02 * t + rng.normal(0, 0.5, n)
-    phases = constant_phases(t, 40 + 10 * ((t // 300) % 2), np.zeros(n))
+    t, x, y, psi = _circling(200_000, (0.01, -0.02), seed=1)
+    phases = constant_phases(t, 40 + 10 * ((t // 300) % 2), np.zeros(t.size))
     assert len(phases) > 60
     tracemalloc.start()
     try:
@@ -443,12 +449,7 @@ def test_the_current_fit_ends_on_the_rows_it_used_when_the_rejection_does_not_se
     import estimators.current as current
 
     monkeypatch.setattr(current, "OUTLIER_SIGMAS", 0.7)
-    omega = 2 * math.pi / 25.0
-    t = np.arange(0.0, 300.0, 0.1)
-    psi = 0.3 + omega * t
-    rng = np.random.default_rng(0)
-    x = 0.35 * np.sin(psi) / omega + 0.01 * t + rng.normal(0, 0.5, t.size)
-    y = -0.35 * np.cos(psi) / omega + rng.normal(0, 0.5, t.size)
+    t, x, y, psi = _circling(3000, (0.01, 0.0), seed=0)
     cur = current.current_from_circles(t, x, y, psi, [(0, t.size)])
     assert cur is not None and math.isfinite(cur.n) and math.isfinite(cur.se_n) and abs(cur.n - 0.01) < 0.005
 
