@@ -89,18 +89,23 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed-base", type=int, default=30_000,
                     help="the vehicles' seeds start here (VF_MODEL_SD was set on 30000+; 40000+ checks it)")
+    ap.add_argument("--keep", metavar="DIR", help="keep each vehicle's log and fitted model here, and reuse them when "
+                    "they are there (to compare changes of `levels` alone on the same fits)")
     ap.add_argument("--csv", help="write each pair's errors and intervals (relative to the truth) here")
     args = ap.parse_args()
     rows, refused, undetermined, currents = [], [], [], []
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as d:
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(args.keep or tmp)
+        d.mkdir(parents=True, exist_ok=True)
         for seed, v, rng in vehicles(args.n, args.seed_base):
-            log, model = Path(d) / f"t{seed}.mcap", Path(d) / f"m{seed}.json"
+            log, model = d / f"t{args.seed_base + seed}.mcap", d / f"m{args.seed_base + seed}.json"
             motion, cur = trial(v, rng)
-            write_mission_mcap(log, sense(motion, SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
-                               1_780_308_000_000_000_000, "x", (38.7, -9.2), {"origin": [38.7, -9.2]}, 0.5)
             try:
-                run_cli("fit", log, "-o", model, "-q")
+                if not (args.keep and model.exists()):
+                    write_mission_mcap(log, sense(motion, SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
+                                       1_780_308_000_000_000_000, "x", (38.7, -9.2), {"origin": [38.7, -9.2]}, 0.5)
+                    run_cli("fit", log, "-o", model, "-q")
                 ci = json.loads(model.read_text())["fit"]["current_ci"]
                 currents.append({"seed": seed, "ok": all(lo <= c <= hi for (lo, hi), c in zip((ci["n"], ci["e"]), cur)),
                                  "z": [(2 * c - lo - hi) / (hi - lo) * 1.96 for (lo, hi), c in zip((ci["n"], ci["e"]), cur)],
@@ -111,9 +116,9 @@ def main() -> None:
                 refused.append((seed, str(exc)))
                 continue
             for r in table["rows"]:
-                if not r["settled"] or r.get("extrapolated") is not False or not r.get("delta_psi_deg_ci"):
+                if not r["settled"] or r.get("extrapolated") is not False:
                     continue
-                if r.get("determined") is False:  # said to be undetermined: no value to check
+                if r.get("determined") is False or not r.get("delta_psi_deg_ci"):  # no value to check
                     undetermined.append((seed, r["a0"], r["da"]))
                     continue
                 lc = limit_cycle(v, r["a0"], r["da"], controller_rate=RATE)
@@ -123,6 +128,7 @@ def main() -> None:
                 rows.append({"seed": seed, "a0": r["a0"], "da": r["da"],
                              "err": math.remainder(r["delta_psi_deg"] - dpsi, 360.0),
                              "covered": lo - 1e-9 <= dpsi + round((lo - dpsi) / 360) * 360 <= hi + 1e-9,
+                             "lo": math.remainder(lo - dpsi, 360.0), "hi": math.remainder(hi - dpsi, 360.0),
                              "vf_err": r["v_f"] / lc.v_f - 1, "vf_covered": vlo <= lc.v_f <= vhi,
                              "vf_lo": vlo / lc.v_f - 1, "vf_hi": vhi / lc.v_f - 1})
             print(f"vehicle {seed}: {sum(1 for x in rows if x['seed'] == seed)} pairs inside the hull "

@@ -39,6 +39,29 @@ def pairs(a0s, das) -> tuple[list[tuple[float, float]], list[tuple[float, float,
 MAX_LOG_SD = 3.0  # a parameter known to within a factor e^3 = 20 (1 sd) or worse is held in the draws
 
 
+def drawable(params: VehicleParams, stderr: dict[str, float], log_cov: dict | None):
+    """(names, covariance of their logs) of the parameters the draws vary, from the fit's
+    covariance, or None without a usable one. A parameter the fit could not identify is held,
+    its row and column out: at its bound (no standard error: absent from `stderr`, or None
+    there), or with a log whose standard deviation passes MAX_LOG_SD (its order of magnitude
+    unknown: a fit's Y_vv of -0.003 ± 10 had a log variance of 1.3e7, and exp of a draw
+    overflowed). The others are drawn from their covariance *given* the held ones at their
+    values, not from their marginal one: a fit whose arm and yaw parameters trade off (log sd
+    3.9 each) is held there, and the marginal draws of the rest broke the trade-offs the log
+    had fixed, giving Δψ ±35-69° at the pairs the trial ran (±1-2° given the held ones)."""
+    if not log_cov or not log_cov.get("names"):
+        return None
+    base = params.to_dict()
+    names = [k for k in log_cov["names"] if k in base]
+    C = np.asarray(log_cov["matrix"], float)
+    if C.shape != (len(names), len(names)) or not np.all(np.isfinite(C)):
+        return None
+    keep = [i for i, k in enumerate(names) if (not stderr or stderr.get(k) is not None)
+            and C[i, i] <= MAX_LOG_SD**2]
+    held = [i for i in range(len(names)) if i not in keep]
+    return [names[i] for i in keep], _given_held(C, keep, held)
+
+
 def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: int,
                 log_cov: dict | None = None) -> list[VehicleParams]:
     """`n` parameter sets drawn log-normally about `params` (masses and damping stay positive):
@@ -51,27 +74,19 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
     gives intervals that are too wide. Parameters with neither are held."""
     rng = np.random.default_rng(seed)
     base = params.to_dict()
-    if log_cov and log_cov.get("names"):
-        names = [k for k in log_cov["names"] if k in base]
-        C = np.asarray(log_cov["matrix"], float)
-        if C.shape == (len(names), len(names)) and np.all(np.isfinite(C)):
-            # a parameter the fit could not identify is held, its row and column out: at its
-            # bound (no standard error: absent from `stderr`, or None there), or with a log
-            # whose standard deviation passes MAX_LOG_SD (its order of magnitude unknown: a
-            # fit's Y_vv of -0.003 ± 10 had a log variance of 1.3e7, and exp of a draw overflowed)
-            keep = [i for i, k in enumerate(names) if (not stderr or stderr.get(k) is not None)
-                    and C[i, i] <= MAX_LOG_SD**2]
-            names, C = [names[i] for i in keep], C[np.ix_(keep, keep)]
-            w, V = np.linalg.eigh((C + C.T) / 2)
-            L = V * np.sqrt(np.clip(w, 0, None))  # C = L L', positive semidefinite part
-            dof = _dof(log_cov.get("dof"))
-            out = []
-            for _ in range(n):
-                z = L @ rng.normal(size=len(names))
-                if dof is not None:  # a multivariate t: the covariance itself estimated from dof + 1 pieces
-                    z = z / math.sqrt(rng.chisquare(dof) / dof)
-                out.append(dataclasses.replace(params, **{k: base[k] * math.exp(z[i]) for i, k in enumerate(names)}))
-            return out
+    drawn = drawable(params, stderr, log_cov)
+    if drawn is not None:
+        names, C = drawn
+        w, V = np.linalg.eigh((C + C.T) / 2)
+        L = V * np.sqrt(np.clip(w, 0, None))  # C = L L', positive semidefinite part
+        dof = _dof(log_cov.get("dof"))
+        out = []
+        for _ in range(n):
+            z = L @ rng.normal(size=len(names))
+            if dof is not None:  # a multivariate t: the covariance itself estimated from dof + 1 pieces
+                z = z / math.sqrt(rng.chisquare(dof) / dof)
+            out.append(dataclasses.replace(params, **{k: base[k] * math.exp(z[i]) for i, k in enumerate(names)}))
+        return out
     names = [k for k, se in stderr.items() if k in base and se is not None and math.isfinite(se) and se > 0
              and base[k] != 0]
     out = []
@@ -81,12 +96,28 @@ def draw_params(params: VehicleParams, stderr: dict[str, float], n: int, seed: i
     return out
 
 
+def _given_held(C: np.ndarray, keep: list[int], held: list[int]) -> np.ndarray:
+    """The covariance of the `keep` parameters' logs with the `held` ones fixed at their
+    values: the conditional C_kk - C_kh C_hh^+ C_hk, not the marginal C_kk."""
+    Ckk = C[np.ix_(keep, keep)]
+    if not held:
+        return Ckk
+    Ckh = C[np.ix_(keep, held)]
+    return Ckk - Ckh @ np.linalg.pinv(C[np.ix_(held, held)]) @ Ckh.T
+
+
 # The fitted model's V_f also carries a systematic error that no parameter draw shows (1 Hz
 # GPS between fixes, the controller's timing, the current's own model error): over 17 random
 # vehicles fitted from three-pair trials (bench_levels_coverage, vehicles 30000+), whole
 # vehicles came out 2-4 % off with intervals of ±1.5-4 %, and the intervals covered 87 % of
 # the pairs. Counted as 1 % (1 sd) beside the draws' spread; checked on 20 other vehicles.
 VF_MODEL_SD = 0.01
+# Δψ's, likewise: over 20 random vehicles (30000+) the intervals of a model conditioned on its
+# trial's calibrations (estimators.conditioning) covered 88 % of the pairs inside the tested
+# hull, and a second vehicle's fit was called disagreeing with its trial; with 0.5° (1 sd)
+# beside the draws and the calibrations, 98 %. Checked on 60 other vehicles (40000+, 50000+,
+# 60000+): 100, 95 and 97 %.
+DPSI_MODEL_SD_DEG = 0.5
 
 
 def _with_model_error(nom: float, lo: float, hi: float, sd: float) -> tuple[float, float]:
@@ -116,45 +147,51 @@ def table(params: VehicleParams, level_pairs, stderr: dict[str, float] | None = 
     draws = draw_params(params, stderr or {}, samples, seed, log_cov) if (stderr or log_cov) and samples > 0 else []
     runs = [(params, a0, da) for a0, da in level_pairs] + [(p, a0, da) for a0, da in level_pairs for p in draws]
     cyc = limit_cycles(runs, controller_rate=controller_rate, done=done)
-    rows = []
-    k = len(draws)
-    for i, (a0, da) in enumerate(level_pairs):
-        nominal = cyc[i]
-        mine = cyc[len(level_pairs) + i * k: len(level_pairs) + (i + 1) * k]
-        row = {"a0": a0, "da": da, "delta_psi_deg": math.degrees(nominal.delta_psi), "v_f": nominal.v_f,
-               "period_s": float(nominal.period), "turn_radius_m": float(nominal.turn_radius),
-               "excursion_m": float(nominal.excursion), "d_max_m": float(nominal.d_max),
-               "settled": bool(math.isfinite(nominal.v_f))}
-        if not row["settled"]:
-            row["note"] = "no limit cycle: the vehicle does not turn at both levels, or did not settle"
-        for q in QUANTITIES:
-            row[q + "_ci"] = None
-        if mine:
-            vals = {"delta_psi_deg": np.degrees([c.delta_psi for c in mine]), "v_f": [c.v_f for c in mine],
-                    "period_s": [c.period for c in mine], "turn_radius_m": [c.turn_radius for c in mine],
-                    "excursion_m": [c.excursion for c in mine]}
-            good = np.isfinite(vals["v_f"])
-            if good.sum() >= max(10, 0.5 * len(mine)):
-                for q, v in vals.items():
-                    v = np.asarray(v, float)[good]
-                    if q == "delta_psi_deg" and row["settled"]:  # about the nominal, so a wrap cannot split it
-                        v = row[q] + _wrap_deg(v - row[q])
-                    lo, hi = np.percentile(v, [2.5, 97.5])
-                    nom = row[q]
-                    if math.isfinite(nom) and not (lo < nom < hi) or (
-                            math.isfinite(nom) and min(nom - lo, hi - nom) < 0.2 * (hi - lo)):
-                        # the draws fall to one side of the model's own value (a bound, a
-                        # skewed likelihood): the interval is widened to the mirror image, so it
-                        # never ends at the value it is an interval of
-                        lo, hi = min(lo, 2 * nom - hi), max(hi, 2 * nom - lo)
-                    if q == "v_f" and math.isfinite(nom):
-                        lo, hi = _with_model_error(nom, lo, hi, VF_MODEL_SD * abs(nom))
-                    row[q + "_ci"] = [float(lo), float(hi)]
-            if good.sum() < len(mine):
-                row["note"] = f"{len(mine) - int(good.sum())} of {len(mine)} draws found no limit cycle"
-            _mark_determined(row)
-        rows.append(row)
-    return rows
+    k, n = len(draws), len(level_pairs)
+    return [_row(a0, da, cyc[i], cyc[n + i * k: n + (i + 1) * k]) for i, (a0, da) in enumerate(level_pairs)]
+
+
+def _row(a0, da, nominal, mine) -> dict:
+    row = {"a0": a0, "da": da, "delta_psi_deg": math.degrees(nominal.delta_psi), "v_f": nominal.v_f,
+           "period_s": float(nominal.period), "turn_radius_m": float(nominal.turn_radius),
+           "excursion_m": float(nominal.excursion), "d_max_m": float(nominal.d_max),
+           "settled": bool(math.isfinite(nominal.v_f))}
+    if not row["settled"]:
+        row["note"] = "no limit cycle: the vehicle does not turn at both levels, or did not settle"
+    for q in QUANTITIES:
+        row[q + "_ci"] = None
+    if not mine:
+        return row
+    vals = {"delta_psi_deg": np.degrees([c.delta_psi for c in mine]), "v_f": [c.v_f for c in mine],
+            "period_s": [c.period for c in mine], "turn_radius_m": [c.turn_radius for c in mine],
+            "excursion_m": [c.excursion for c in mine]}
+    good = np.isfinite(vals["v_f"])
+    if good.sum() >= max(10, 0.5 * len(mine)):
+        for q, v in vals.items():
+            v = np.asarray(v, float)[good]
+            if q == "delta_psi_deg" and row["settled"]:  # about the nominal, so a wrap cannot split it
+                v = row[q] + _wrap_deg(v - row[q])
+            row[q + "_ci"] = _interval(q, v, row[q])
+    if good.sum() < len(mine):
+        row["note"] = f"{len(mine) - int(good.sum())} of {len(mine)} draws found no limit cycle"
+    _mark_determined(row)
+    return row
+
+
+def _interval(q: str, v: np.ndarray, nom: float) -> list[float]:
+    """The 95 % interval of quantity `q` from its draws `v` about the model's own value
+    `nom`, with the model's own error beside."""
+    lo, hi = np.percentile(v, [2.5, 97.5])
+    if math.isfinite(nom) and not (lo < nom < hi) or (math.isfinite(nom) and min(nom - lo, hi - nom) < 0.2 * (hi - lo)):
+        # the draws fall to one side of the model's own value (a bound, a skewed likelihood):
+        # the interval is widened to the mirror image, so it never ends at the value it is an
+        # interval of
+        lo, hi = min(lo, 2 * nom - hi), max(hi, 2 * nom - lo)
+    if q == "v_f" and math.isfinite(nom):
+        lo, hi = _with_model_error(nom, lo, hi, VF_MODEL_SD * abs(nom))
+    if q == "delta_psi_deg" and math.isfinite(nom):
+        lo, hi = _with_model_error(nom, lo, hi, DPSI_MODEL_SD_DEG)
+    return [float(lo), float(hi)]
 
 
 def mark_unconverged(rows: list[dict]) -> None:
@@ -167,6 +204,14 @@ def mark_unconverged(rows: list[dict]) -> None:
             row["determined"] = False
             row["note"] = ("the fit of this model did not converge (its optimiser was still creeping along a "
                            "valley when it stopped): no interval bounds its error; fit it again from a longer log")
+
+
+def mark_disagreeing(rows: list[dict], note: str) -> None:
+    """Every pair of a model that disagrees with its own trial's calibrations is UNDETERMINED."""
+    for row in rows:
+        if row.get("settled"):
+            row["determined"] = False
+            row["note"] = note
 
 
 def _mark_determined(row: dict) -> None:

@@ -7,6 +7,7 @@ Works on the canonical table; knows no file formats.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,7 +153,7 @@ def phase_json(r: PhaseResult) -> dict:
 
 
 __all__ = ["Phase", "split_phases", "calibrate_trial", "TrialCalibration", "PhaseResult", "phase_json",
-           "tested_level_pairs", "trial_in_window"]
+           "tested_level_pairs", "trial_in_window", "tested_calibrations"]
 
 
 def tested_level_pairs(df) -> list[tuple[float, float]]:
@@ -182,3 +183,29 @@ def trial_in_window(df: pd.DataFrame, t_from: float | None = None, t_to: float |
     if sum(p.kind == "spiral" for p in phases) < 2:
         return None
     return calibrate_trial(w, axis=axis)
+
+
+def _current_json(c: Current | None) -> dict | None:
+    return None if c is None else {"n": c.n, "e": c.e, "se_n": c.se_n, "se_e": c.se_e, "df": c.df}
+
+
+def tested_calibrations(df: pd.DataFrame) -> dict | None:
+    """What a log's spirals measured directly, for the model fitted to it (`levels` conditions
+    the model's uncertainty on it): each calibrated spiral phase's Δψ, V_f, their intervals and
+    its drift's course over the ground, and the current they share, with its standard errors
+    (its error moves every phase's drift alike). None when no phase calibrates: a log that is
+    not a trial leaves the model as its fit gave it."""
+    try:
+        trial = trial_in_window(df)
+        if trial is not None:
+            cals = [r.calibration for r in trial.phases if r.calibration is not None]
+            current = trial.current
+        else:
+            c = calibrate(df)
+            cals, current = [c], c.current
+    except (EstimationError, TooLittleData, ArithmeticError, ValueError):
+        return None
+    phases = [{"a0": c.a0, "da": c.da, "delta_psi_deg": math.degrees(c.delta_psi),
+               "delta_psi_ci_deg": [math.degrees(v) for v in c.delta_psi_ci], "v_f": c.v_f, "v_f_ci": list(c.v_f_ci),
+               "course_deg": math.degrees(c.course)} for c in cals if c.a0 is not None and c.da is not None]
+    return {"phases": phases, "current": _current_json(current)} if phases else None

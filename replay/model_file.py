@@ -76,6 +76,25 @@ def tested_levels(spec: str) -> list[tuple[float, float]]:
     return [p for p in out if all(math.isfinite(v) and 0 <= v <= 100 for v in p)]
 
 
+MAX_TESTED_PHASES = 20  # a trial of more level pairs than this is conditioned on its first 20
+
+
+def tested_calibrations(spec: str, option: str = "--model") -> dict | None:
+    """What the spirals of the log behind a `fit -o` model measured at its tested pairs (None
+    for 'medusa', a bare parameter file, or a model of a log that was no trial)."""
+    data = _data(spec)
+    tc = data.get("tested_calibrations") if isinstance(data, dict) else None
+    if tc is None:
+        return None
+    phases = tc.get("phases") if isinstance(tc, dict) else None
+    cur = tc.get("current") if isinstance(tc, dict) else None
+    if not isinstance(phases, list) or not all(isinstance(p, dict) for p in phases) or not (
+            cur is None or isinstance(cur, dict)):
+        raise BadInputError(f"{option} {spec}: tested_calibrations must be {{\"phases\": [{{...}}], \"current\": "
+                            "{...} or null}; write the model again with `auv-replay fit -o`")
+    return {"phases": phases[:MAX_TESTED_PHASES], "current": cur}
+
+
 def fit_unconverged(spec: str) -> bool:
     """Whether a `fit -o` file says its optimiser stopped before a minimum (creeping along a
     flat valley): its covariance then describes no minimum and bounds nothing."""

@@ -108,6 +108,12 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
         assert rows[(a0, da)]["delta_psi_deg"] == pytest.approx(math.degrees(ref.delta_psi), abs=2.0)
         assert rows[(a0, da)]["v_f"] == pytest.approx(ref.v_f, rel=0.04)
     assert "covariance" in j["uncertainty"]
+    # the model given what its own trial calibrated at the three pairs it ran (fit -o stores it)
+    cond = j["conditioning"]
+    assert cond["applied"] and {tuple(p) for p in cond["pairs"]} == {tuple(map(float, p)) for p in PAIRS}
+    for r in cond["at_pairs"]:
+        ref = math.degrees(limit_cycle(VEHICLE, r["a0"], r["da"], controller_rate=10.0).delta_psi)
+        assert abs(r["conditioned_deg"] - ref) < 1.0
     checked = [c for c in j["consistency"] if c["agrees"] is not None]
     assert len(checked) == 3 and all(c["agrees"] for c in checked)
     assert all(c["v_f_difference"] is not None for c in checked)  # V_f is compared too, not Δψ alone
@@ -126,6 +132,17 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     wrong = run_cli("levels", "--vehicle", "medusa", "--a0", "50", "--da", "15", "--log", log)
     assert wrong.returncode == 0 and wrong.stdout.count("DISAGREE") == 3
+    # the same model with a trial that calibrated 25° away at its pairs: it disagrees with its
+    # own trial beyond both uncertainties, so no pair is a value to load
+    data = json.loads(model.read_text())
+    for ph in data["tested_calibrations"]["phases"]:
+        ph["delta_psi_deg"] += 25.0
+        ph["delta_psi_ci_deg"] = [v + 25.0 for v in ph["delta_psi_ci_deg"]]
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(data))
+    res = run_cli("levels", "--model", other, "--a0", "50,60", "--da", "15,20", "--samples", "20")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("UNDETERMINED: the model disagrees with its own trial") == 4
     # the same model, said by its fit not to have converged: no pair is a value to load
     data = json.loads(model.read_text())
     assert data["fit"]["converged"] is True
@@ -219,12 +236,12 @@ def test_draws_from_a_covariance_of_few_segments_are_a_t_with_its_degrees_of_fre
 
 def test_the_v_f_interval_keeps_the_models_own_error_where_the_draws_hardly_spread():
     """Parameters known to 1e-6 leave the draws almost one limit cycle; V_f's interval still
-    holds the model's systematic 1 % (1 sd): ±1.96 % of V_f about the model's value, while
-    Δψ's interval stays as narrow as its draws (the limit cycles' own numerical spread, about
+    holds the model's systematic 1 % (1 sd): ±1.96 % of V_f about the model's value, and Δψ's
+    its 0.5°: ±0.98°, give or take the limit cycles' own numerical spread of the draws (about
     a tenth of a degree)."""
     import math
 
-    from estimators.levels import VF_MODEL_SD, table
+    from estimators.levels import DPSI_MODEL_SD_DEG, VF_MODEL_SD, table
 
     se = {k: abs(v) * 1e-6 for k, v in MEDUSA.to_dict().items() if v}
     row, = table(MEDUSA, [(45.0, 15.0)], se, samples=20, seed=1)
@@ -232,4 +249,125 @@ def test_the_v_f_interval_keeps_the_models_own_error_where_the_draws_hardly_spre
     assert math.isclose((hi - lo) / 2, 1.959964 * VF_MODEL_SD * row["v_f"], rel_tol=1e-3)
     assert math.isclose((lo + hi) / 2, row["v_f"], rel_tol=1e-4)
     dlo, dhi = row["delta_psi_deg_ci"]
-    assert dhi - dlo < 0.5
+    assert 1.959964 * DPSI_MODEL_SD_DEG <= (dhi - dlo) / 2 < 1.959964 * DPSI_MODEL_SD_DEG + 0.25
+
+
+def test_the_draws_hold_an_unbounded_parameter_and_vary_the_rest_given_it():
+    """A parameter whose log the fit leaves beyond MAX_LOG_SD is held at its value; the others
+    are drawn from their distribution *given* it, not from their marginal one. A fit whose arm
+    traded off against its yaw parameters was held there, and the marginal draws of the rest
+    broke the trade-off: Δψ ±35-69° at the pairs its trial ran. The reference is a separate
+    computation: the residual spread of m_u's log regressed on L's, over numpy's own
+    multivariate normal samples of the same covariance."""
+    import numpy as np
+
+    from estimators.levels import MAX_LOG_SD, draw_params
+
+    a, b, rho = 0.2, 4.0, 0.99
+    assert b > MAX_LOG_SD
+    C = [[a * a, rho * a * b], [rho * a * b, b * b]]
+    draws = draw_params(MEDUSA, {"m_u": 1.0, "L": 1.0}, 4000, 5, {"names": ["m_u", "L"], "matrix": C})
+    assert all(d.L == MEDUSA.L for d in draws)
+    got = np.std(np.log([d.m_u / MEDUSA.m_u for d in draws]))
+    xy = np.random.default_rng(9).multivariate_normal([0, 0], C, size=200_000)
+    slope, icpt = np.polyfit(xy[:, 1], xy[:, 0], 1)
+    ref = np.std(xy[:, 0] - slope * xy[:, 1] - icpt)
+    assert got == pytest.approx(ref, rel=0.05)
+    assert got < 0.2 * a  # the marginal spread would be a
+
+
+def _calibrations(vehicle, pairs, half_deg=0.3, vf_rel=0.01, current_se=1e-4, course_off=0.0):
+    """What a trial of `vehicle` calibrated at `pairs`, as `tested_calibrations` stores it:
+    its noiseless limit cycles with intervals of the given widths."""
+    out = []
+    for a0, da in pairs:
+        lc = limit_cycle(vehicle, a0, da, controller_rate=10.0)
+        d, v = math.degrees(lc.delta_psi), lc.v_f
+        out.append({"a0": a0, "da": da, "delta_psi_deg": d, "delta_psi_ci_deg": [d - half_deg, d + half_deg],
+                    "v_f": v, "v_f_ci": [v * (1 - 1.96 * vf_rel), v * (1 + 1.96 * vf_rel)], "course_deg": d + course_off})
+    return {"phases": out, "current": {"n": 0.01, "e": 0.0, "se_n": current_se, "se_e": current_se, "df": 100}}
+
+
+def test_the_model_is_moved_to_what_its_trial_calibrated_and_narrowed_there():
+    """The fitted model is MEDUSA; the vehicle the trial ran is MEDUSA with 25 % more yaw
+    damping, which the fit's covariance allows (log sd 0.3). Given the trial's calibrations at
+    two pairs, the model's Δψ there comes to within the calibrations' uncertainty of the
+    truth's, and at a pair between them it moves toward the truth's too (the reference: the
+    true vehicle's own limit cycles)."""
+    import dataclasses
+
+    from estimators.conditioning import DPSI_MODEL_SD_DEG, condition
+    from estimators.levels import table
+
+    true = dataclasses.replace(MEDUSA, N_r=MEDUSA.N_r * 1.25, N_rr=MEDUSA.N_rr * 1.25)
+    names = ["m_u", "m_v", "N_r", "N_rr"]
+    cov = {"names": names, "matrix": [[0.01 if i == j else 0.0 for j in range(4)] for i in range(4)]}
+    cov["matrix"][2][2] = cov["matrix"][3][3] = 0.09
+    se = {k: 1.0 for k in names}
+    tested = [(45.0, 15.0), (70.0, 25.0)]
+    c = condition(MEDUSA, se, cov, _calibrations(true, tested), 10.0)
+    assert c.note is None
+    for r, (a0, da) in zip(c.before, tested):
+        truth = math.degrees(limit_cycle(true, a0, da, controller_rate=10.0).delta_psi)
+        assert abs(r["model_deg"] - truth) > 1.0  # MEDUSA is that far off
+        # within the calibration's uncertainty (its ±0.3° and the model's own 0.5°), and most of the way
+        assert abs(r["conditioned_deg"] - truth) < 1.96 * math.hypot(0.3 / 1.96, DPSI_MODEL_SD_DEG)
+        assert abs(r["conditioned_deg"] - truth) < 0.5 * abs(r["model_deg"] - truth)
+    mid = (60.0, 20.0)
+    truth = math.degrees(limit_cycle(true, *mid, controller_rate=10.0).delta_psi)
+    before, = table(MEDUSA, [mid], se, 60, 0, 10.0, cov)
+    after, = table(c.params, [mid], se, 60, 0, 10.0, c.log_cov)
+    assert abs(after["delta_psi_deg"] - truth) < 0.5 * abs(before["delta_psi_deg"] - truth)
+    width = lambda r: r["delta_psi_deg_ci"][1] - r["delta_psi_deg_ci"][0]  # noqa: E731
+    assert width(after) < 0.5 * width(before)
+
+
+def test_calibrations_that_disagree_with_the_model_leave_it_as_fitted_and_say_so():
+    """A trial 20° away from anything the model's uncertainty allows is no evidence about this
+    model (another vehicle, another controller): the model and its covariance stay the fit's,
+    with a note; without a measured current the calibrations hold it, and nothing is done."""
+    import dataclasses
+
+    from estimators.conditioning import condition
+
+    far = dataclasses.replace(MEDUSA, N_r=MEDUSA.N_r * 4, N_rr=MEDUSA.N_rr * 4, m_v=MEDUSA.m_v * 0.5)
+    cov = {"names": ["m_u", "N_r"], "matrix": [[1e-4, 0.0], [0.0, 1e-4]]}
+    se = {"m_u": 1.0, "N_r": 1.0}
+    c = condition(MEDUSA, se, cov, _calibrations(far, [(45.0, 15.0)]), 10.0)
+    assert c.params == MEDUSA and c.log_cov is cov and "disagrees" in c.note
+    cals = _calibrations(MEDUSA, [(45.0, 15.0)])
+    cals["current"] = None
+    c = condition(MEDUSA, se, cov, cals, 10.0)
+    assert c.params == MEDUSA and "no current" in c.note
+
+
+def test_the_shared_current_correlates_every_phase_of_a_trial():
+    """The current measured once moves every phase's drift alike: the covariance of two
+    phases' Δψ and log V_f is the current's, J Σ Jᵀ. J is computed here by finite
+    differences of the drift's geometry (the ground drift less the current, its course and
+    speed), a separate computation from the analytic one in the code."""
+    import numpy as np
+
+    from estimators.conditioning import _observations
+
+    cals = _calibrations(MEDUSA, [(45.0, 15.0), (70.0, 25.0)], current_se=0.002)
+    pairs, y, R = _observations(cals)
+    assert pairs == [(45.0, 15.0), (70.0, 25.0)]
+
+    def outputs(dc):
+        out = []
+        for p in cals["phases"]:
+            c, v = math.radians(p["course_deg"]), p["v_f"]
+            vx, vy = v * math.cos(c) - dc[0], v * math.sin(c) - dc[1]  # a current error taken out of the drift
+            out += [p["delta_psi_deg"] + math.degrees(math.atan2(vy, vx) - c), math.log(math.hypot(vx, vy))]
+        return np.array(out)
+
+    h = 1e-6
+    J = np.column_stack([(outputs(np.eye(2)[k] * h) - outputs(-np.eye(2)[k] * h)) / (2 * h) for k in range(2)])
+    from scipy import stats
+
+    q = stats.t.ppf(0.975, 100) / stats.norm.ppf(0.975)
+    shared = J @ np.diag([(q * 0.002) ** 2] * 2) @ J.T
+    assert R[:2, 2:] == pytest.approx(shared[:2, 2:], rel=1e-4)
+    assert np.all(np.linalg.eigvalsh(R) > 0)
+

@@ -70,14 +70,17 @@ def fit_lines(f) -> list[str]:
 
 
 def write_model(out, f, table) -> None:
-    """The model, its fit and the level pairs the log ran at (`levels` calls the rest extrapolation)."""
-    from estimators.phases import tested_level_pairs
+    """The model, its fit, the level pairs the log ran at (`levels` calls the rest
+    extrapolation) and what its spirals measured there (`levels` conditions the model on it)."""
+    from estimators.phases import tested_calibrations, tested_level_pairs
 
     from ..io_util import atomic_path
 
+    tested = [list(p) for p in tested_level_pairs(table)]
+    cals = tested_calibrations(table) if tested else None
     with atomic_path(out) as tmp:
-        tested = [list(p) for p in tested_level_pairs(table)]
-        tmp.write_text(dumps({"params": f.params.to_dict(), "fit": f.to_json(), "tested_levels": tested}) + "\n")
+        tmp.write_text(dumps({"params": f.params.to_dict(), "fit": f.to_json(), "tested_levels": tested,
+                              "tested_calibrations": cals}) + "\n")
 
 
 def register(group):

@@ -154,9 +154,16 @@ def check_line(c) -> str:
             + vf + ("" if c["agrees"] else "  DISAGREE: the model or the calibration is not to be trusted here"))
 
 
+def _source(t) -> str:
+    if not t["log_cov"]:
+        return "independent standard errors"
+    c = t["conditioning"]
+    return "the fit’s covariance" + (", given its trial’s calibrations" if c and c["applied"] else "")
+
+
 def table_lines(t) -> list[str]:
     head = (f"95 % intervals from {t['samples']} parameter draws "
-            f"({'the fit’s covariance' if t['log_cov'] else 'independent standard errors'})" if t["samples"] else
+            f"({_source(t)})" if t["samples"] else
             "no intervals (the model has no standard errors: give --param-sd)")
     lines = [f"model {t['spec']}; {len(t['rows'])} pairs, controller {rate_text(t['rate'])}; " + head,
              f"{'a0':>5} {'Δa':>4}  {'Δψ [°]':>22}  {'V_f [cm/s]':>20}  {'T [s]':>6}  {'radius':>6}  {'excursion':>9}"]
@@ -170,6 +177,9 @@ def table_lines(t) -> list[str]:
     else:
         lines.append("no tested pairs known (give --log TRIAL, or a model from `fit -o`): every value is the model's "
                      "extrapolation")
+    cl = conditioning_line(t["conditioning"])
+    if cl:
+        lines.append(cl)
     if t["rec"] is not None:
         lines.append(recommendation_line(t["rec"]))
     return lines + [check_line(c) for c in t["checks"]]
@@ -191,7 +201,9 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     recommendation and the checks against the trial."""
     from estimators import levels as lv
 
-    from ..model_file import fit_unconverged, load_model, model_uncertainty, tested_levels
+    from estimators.conditioning import condition
+
+    from ..model_file import fit_unconverged, load_model, model_uncertainty, tested_calibrations, tested_levels
 
     params, _ = load_model(spec, opt)
     rate = parse_rate(controller_rate)
@@ -203,6 +215,13 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
         stderr, log_cov = {k: abs(v) * param_sd for k, v in params.to_dict().items()}, None
     n = int(samples) if (stderr or log_cov) else 0
     check_budget(len(grid), n, int(max_cycles))
+    cond = None
+    if log_cov and n and not fit_unconverged(spec):
+        tested_cal = tested_calibrations(spec)
+        if tested_cal:
+            cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
+            if cond is not None and cond.note is None:
+                params, log_cov = cond.params, cond.log_cov
     cal_phases = calibrated_phases(log_path) if log_path else []
     extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
     check_budget(len(grid) + len(extra), n, int(max_cycles))
@@ -211,13 +230,32 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
     if fit_unconverged(spec) and param_sd is None:
         lv.mark_unconverged(rows)
+    elif cond is not None and cond.disagrees:
+        lv.mark_disagreeing(rows, cond.note)
     tested = tested_levels(spec) + extra
     lv.mark_extrapolated(rows, tested)
     rec = lv.recommend(rows, float(current_speed), float(margin), allow_extrapolated=extrapolate) \
         if current_speed is not None else None
     return {"spec": spec, "rate": rate, "samples": n, "stderr": stderr, "log_cov": log_cov, "rows": rows,
-            "skipped": skipped, "tested": tested, "rec": rec,
+            "skipped": skipped, "tested": tested, "rec": rec, "conditioning": _conditioning_json(cond),
             "checks": lv.consistency(check_rows, cal_phases) if cal_phases else []}
+
+
+def _conditioning_json(c) -> dict | None:
+    if c is None:
+        return None
+    return {"applied": c.note is None, "pairs": [list(p) for p in c.pairs], "note": c.note, "at_pairs": c.before}
+
+
+def conditioning_line(c) -> str | None:
+    """What the trial's calibrations did to the model: where they moved it, or why not."""
+    if c is None:
+        return None
+    if not c["applied"]:
+        return f"note: {c['note']}"
+    moved = "; ".join(f"{r['a0']:g}/{r['da']:g}: Δψ {r['model_deg']:.2f} → {r['conditioned_deg']:.2f}° (calibrated "
+                      f"{r['calibrated_deg']:.2f}°)" for r in c["at_pairs"])
+    return "conditioned on its trial's calibrations at the tested pairs: " + moved
 
 
 def to_json(t) -> dict:
@@ -225,7 +263,8 @@ def to_json(t) -> dict:
             "uncertainty": ("the fit's covariance of the parameters" if t["log_cov"] else
                             "parameter standard errors, drawn independently" if t["stderr"] else None),
             "rows": t["rows"], "skipped": [{"a0": a, "da": d, "reason": w} for a, d, w in t["skipped"]],
-            "tested_levels": [list(p) for p in t["tested"]], "recommendation": t["rec"], "consistency": t["checks"]}
+            "tested_levels": [list(p) for p in t["tested"]], "recommendation": t["rec"],
+            "conditioning": t["conditioning"], "consistency": t["checks"]}
 
 
 def register(group):
