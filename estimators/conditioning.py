@@ -62,7 +62,9 @@ def _observations(tested: dict):
     Raises ValueError without a usable calibration under a measured current."""
     cur = tested.get("current") if isinstance(tested, dict) else None
     if not isinstance(cur, dict):
-        raise ValueError("the trial measured no current, so its calibrations hold it: nothing to condition on")
+        raise ValueError("its trial measured no current, so they hold whatever current there was, and the model "
+                         "the current its fit put there; a constant-command phase of two turns or more in the trial "
+                         "would separate the two")
     se = np.array([float(cur["se_n"]), float(cur["se_e"])])
     q = t_quantile(0.975, max(float(cur.get("df") or 1), 1.0)) / 1.959964
     Sc = np.diag((q * se) ** 2)

@@ -143,6 +143,23 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     res = run_cli("levels", "--model", other, "--a0", "50,60", "--da", "15,20", "--samples", "20")
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("UNDETERMINED: the model disagrees with its own trial") == 4
+    # a trial that measured no current: its calibrations hold whatever current there was, so
+    # the model is not conditioned on them; it is checked against them, and where one of them
+    # is 25° away that pair DISAGREEs and the others agree
+    data = json.loads(model.read_text())
+    data["tested_calibrations"]["current"] = None
+    ph = data["tested_calibrations"]["phases"][1]
+    ph["delta_psi_deg"] += 25.0
+    ph["delta_psi_ci_deg"] = [v + 25.0 for v in ph["delta_psi_ci_deg"]]
+    nocur = tmp_path / "nocurrent.json"
+    nocur.write_text(json.dumps(data))
+    res = run_cli("levels", "--model", nocur, "--a0", "50", "--da", "15", "--samples", "20", "--json")
+    assert res.returncode == 0, res.stderr
+    j = json.loads(res.stdout)
+    assert not j["conditioning"]["applied"] and "measured no current" in j["conditioning"]["note"]
+    assert j["checks_against"] == "the model's own trial"
+    assert [(c["a0"], c["da"], c["agrees"]) for c in j["consistency"]] == \
+        [(float(a), float(d), (a, d) != PAIRS[1]) for a, d in PAIRS]
     # the same model, said by its fit not to have converged: no pair is a value to load
     data = json.loads(model.read_text())
     assert data["fit"]["converged"] is True
@@ -338,7 +355,7 @@ def test_calibrations_that_disagree_with_the_model_leave_it_as_fitted_and_say_so
     cals = _calibrations(MEDUSA, [(45.0, 15.0)])
     cals["current"] = None
     c = condition(MEDUSA, se, cov, cals, 10.0)
-    assert c.params == MEDUSA and "no current" in c.note
+    assert c.params == MEDUSA and "measured no current" in c.note
 
 
 def test_the_shared_current_correlates_every_phase_of_a_trial():

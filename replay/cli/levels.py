@@ -182,6 +182,8 @@ def table_lines(t) -> list[str]:
         lines.append(cl)
     if t["rec"] is not None:
         lines.append(recommendation_line(t["rec"]))
+    if t["checks"] and t["checks_against"] == "the model's own trial":
+        lines.append("the model against its own trial's calibrations (fit -o stored them):")
     return lines + [check_line(c) for c in t["checks"]]
 
 
@@ -216,13 +218,17 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     n = int(samples) if (stderr or log_cov) else 0
     check_budget(len(grid), n, int(max_cycles))
     cond = None
-    if log_cov and n and not fit_unconverged(spec):
-        tested_cal = tested_calibrations(spec)
-        if tested_cal:
-            cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
-            if cond is not None and cond.note is None:
-                params, log_cov = cond.params, cond.log_cov
-    cal_phases = calibrated_phases(log_path) if log_path else []
+    tested_cal = tested_calibrations(spec) if param_sd is None else None
+    if tested_cal and log_cov and n and not fit_unconverged(spec):
+        cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
+        if cond is not None and cond.note is None:
+            params, log_cov = cond.params, cond.log_cov
+    # the model against its own trial's calibrations where it was not conditioned on them (the
+    # trial measured no current): a fit that put the drift into a current it could not bound
+    # disagreed with its trial by 3.9° at the one pair it ran, with an interval of ±1°
+    own = tested_cal["phases"] if tested_cal and not log_path and (cond is None or cond.note and not cond.disagrees) \
+        else []
+    cal_phases = calibrated_phases(log_path) if log_path else [c for c in own if c.get("a0") is not None]
     extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
     check_budget(len(grid) + len(extra), n, int(max_cycles))
     rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov,
@@ -232,13 +238,14 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
         lv.mark_unconverged(rows)
     elif cond is not None and cond.disagrees:
         lv.mark_disagreeing(rows, cond.note)
-    tested = tested_levels(spec) + extra
+    tested = list(dict.fromkeys(tested_levels(spec) + extra))
     lv.mark_extrapolated(rows, tested)
     rec = lv.recommend(rows, float(current_speed), float(margin), allow_extrapolated=extrapolate) \
         if current_speed is not None else None
     return {"spec": spec, "rate": rate, "samples": n, "stderr": stderr, "log_cov": log_cov, "rows": rows,
             "skipped": skipped, "tested": tested, "rec": rec, "conditioning": _conditioning_json(cond),
-            "checks": lv.consistency(check_rows, cal_phases) if cal_phases else []}
+            "checks": lv.consistency(check_rows, cal_phases) if cal_phases else [],
+            "checks_against": "the trial given with --log" if log_path else "the model's own trial" if cal_phases else None}
 
 
 def _conditioning_json(c) -> dict | None:
@@ -264,7 +271,7 @@ def to_json(t) -> dict:
                             "parameter standard errors, drawn independently" if t["stderr"] else None),
             "rows": t["rows"], "skipped": [{"a0": a, "da": d, "reason": w} for a, d, w in t["skipped"]],
             "tested_levels": [list(p) for p in t["tested"]], "recommendation": t["rec"],
-            "conditioning": t["conditioning"], "consistency": t["checks"]}
+            "conditioning": t["conditioning"], "consistency": t["checks"], "checks_against": t["checks_against"]}
 
 
 def register(group):
