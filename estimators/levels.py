@@ -206,6 +206,34 @@ def mark_unconverged(rows: list[dict]) -> None:
                            "valley when it stopped): no interval bounds its error; fit it again from a longer log")
 
 
+FITTED_BESIDE = 3  # the current (N, E) and the command delay, fitted with the parameters
+
+
+def too_few_segments(log_cov: dict | None) -> tuple[int, int] | None:
+    """(segments, unknowns) when the fit's cluster-robust covariance came from fewer segments
+    than it had unknowns, else None. Its rank is at most the segments less one: the sample
+    trial's 10-minute fit had 4 segments for 13 unknowns, so its draws varied 3 directions and
+    held the rest, and its Δψ at the pair the trial ran came out -68.2° (±1.0°) where the
+    vehicle's is -64.4°."""
+    dof = _dof((log_cov or {}).get("dof"))
+    names = (log_cov or {}).get("names") or []
+    unknowns = len(names) + FITTED_BESIDE
+    if dof is None or not names or dof + 1 > unknowns:
+        return None
+    return int(dof) + 1, unknowns
+
+
+def mark_too_few_segments(rows: list[dict], segments: int, unknowns: int) -> None:
+    """Every pair of a model whose covariance cannot bound its uncertainty is UNDETERMINED."""
+    for row in rows:
+        if row.get("settled"):
+            row["determined"] = False
+            row["note"] = (f"the fit had {segments} segments of its log for {unknowns} unknowns, so its covariance "
+                           f"bounds at most {segments - 1} directions of the model's uncertainty and no interval "
+                           f"here bounds the error; fit a longer log: at least {unknowns + 1} segments "
+                           f"({(unknowns + 1) * 2} min at fit's default --segment of 120 s)")
+
+
 def mark_disagreeing(rows: list[dict], note: str) -> None:
     """Every pair of a model that disagrees with its own trial's calibrations is UNDETERMINED."""
     for row in rows:

@@ -132,6 +132,12 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     assert (tmp_path / "t.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     wrong = run_cli("levels", "--vehicle", "medusa", "--a0", "50", "--da", "15", "--log", log)
     assert wrong.returncode == 0 and wrong.stdout.count("DISAGREE") == 3
+    _the_model_file_says_what_levels_may_claim(tmp_path, model)
+
+
+def _the_model_file_says_what_levels_may_claim(tmp_path, model):
+    """Variants of the fitted model's file, each changing one thing it says."""
+    from tests.test_phases import PAIRS
     # the same model with a trial that calibrated 25° away at its pairs: it disagrees with its
     # own trial beyond both uncertainties, so no pair is a value to load
     data = json.loads(model.read_text())
@@ -160,6 +166,16 @@ def test_a_model_fitted_to_a_trial_predicts_pairs_the_trial_never_used(tmp_path)
     assert j["checks_against"] == "the model's own trial"
     assert [(c["a0"], c["da"], c["agrees"]) for c in j["consistency"]] == \
         [(float(a), float(d), (a, d) != PAIRS[1]) for a, d in PAIRS]
+    # the same model, its covariance said to come from 4 segments: it bounds at most 3 of its
+    # 13 unknowns' directions, so no pair has an interval that bounds anything
+    data = json.loads(model.read_text())
+    data["fit"]["param_log_cov"]["dof"] = 3
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(data))
+    res = run_cli("levels", "--model", short, "--a0", "50,60", "--da", "15", "--samples", "20", "--json")
+    assert res.returncode == 0, res.stderr
+    j = json.loads(res.stdout)
+    assert all(r["determined"] is False and "4 segments" in r["note"] for r in j["rows"] if r["settled"])
     # the same model, said by its fit not to have converged: no pair is a value to load
     data = json.loads(model.read_text())
     assert data["fit"]["converged"] is True
@@ -388,3 +404,20 @@ def test_the_shared_current_correlates_every_phase_of_a_trial():
     assert R[:2, 2:] == pytest.approx(shared[:2, 2:], rel=1e-4)
     assert np.all(np.linalg.eigvalsh(R) > 0)
 
+
+
+def test_a_covariance_from_few_segments_has_no_more_directions_than_segments():
+    """The premise of calling a model from too few segments UNDETERMINED: the cluster-robust
+    covariance of k segments has rank at most k - 1 at a least-squares minimum (the segments'
+    scores sum to zero there), whatever the number of unknowns (numpy's rank of it, for
+    random Jacobians)."""
+    import numpy as np
+
+    from estimators.fit import _cluster_covariance
+
+    rng = np.random.default_rng(4)
+    for k, n in ((4, 13), (10, 13), (17, 13)):
+        J = rng.normal(size=(k * 30, n))
+        res = rng.normal(size=k * 30)
+        res -= J @ np.linalg.lstsq(J, res, rcond=None)[0]  # the residuals at the minimum: J' r = 0
+        assert np.linalg.matrix_rank(_cluster_covariance(J, res, k), tol=1e-9) == min(k - 1, n)

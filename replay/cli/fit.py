@@ -66,6 +66,13 @@ def fit_lines(f) -> list[str]:
     if f.turning_radius:
         lines.append(f"turning radius {f.turning_radius:.2f} m")
     lines.append("NRMSE " + ", ".join(f"{k} {v:.4f}" for k, v in f.nrmse.items()) + f" over {f.segments} segments")
+    from estimators.levels import too_few_segments
+
+    short = too_few_segments(f.param_log_cov)
+    if short:
+        lines.append(f"note: {short[0]} segments for {short[1]} unknowns: the standard errors cover at most "
+                     f"{short[0] - 1} directions of the model's uncertainty and understate it; `levels` gives no "
+                     f"interval from this model (a log of {short[1] + 1} segments or more would)")
     return lines + [f"note: {w}" for w in f.warnings]
 
 

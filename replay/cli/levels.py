@@ -219,7 +219,8 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     check_budget(len(grid), n, int(max_cycles))
     cond = None
     tested_cal = tested_calibrations(spec) if param_sd is None else None
-    if tested_cal and log_cov and n and not fit_unconverged(spec):
+    short = lv.too_few_segments(log_cov) if param_sd is None else None
+    if tested_cal and log_cov and n and not fit_unconverged(spec) and short is None:
         cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
         if cond is not None and cond.note is None:
             params, log_cov = cond.params, cond.log_cov
@@ -236,6 +237,8 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
     if fit_unconverged(spec) and param_sd is None:
         lv.mark_unconverged(rows)
+    elif short is not None:
+        lv.mark_too_few_segments(rows, *short)
     elif cond is not None and cond.disagrees:
         lv.mark_disagreeing(rows, cond.note)
     tested = list(dict.fromkeys(tested_levels(spec) + extra))
