@@ -210,6 +210,12 @@ def summary_lines(summ, o, lc, spec, n, wall, out) -> list[str]:
         lines.append(f"worst: block {w['block']} scenario {w['scenario']}: current {100 * w['current_speed']:.1f} cm/s "
                      f"toward {w['current_dir_deg']:.0f}°, Δψ̂ {loaded:.1f}° ({off:+.1f}° from the model's Δψ), "
                      f"started {w['start_distance']:.0f} m away, {w['distance_at_end_m']:.0f} m away at the end")
+    from estimators.levels import too_few_segments
+
+    short = too_few_segments(spec.log_cov)
+    if short:
+        lines.append(f"note: the model's covariance came from {short[0]} segments for {short[1]} unknowns: its "
+                     "parameter draws vary too few directions, so the spread above understates the model's part")
     return lines + [f"wrote {out}" + (f" and {o['plot']}" if o["plot"] else "")]
 
 
