@@ -40,7 +40,7 @@ from .smoothing import t_quantile
 STEP_SD = 0.05  # the Jacobian's step, in the fit's standard deviations (see _Model.linearised)
 MAX_ITERATIONS = 6
 SECANT_ITERATIONS = 3
-GATE_CHI2_999 = (10.83, 13.82, 16.27, 18.47, 20.52, 22.46, 24.32, 26.12)  # chi-square 99.9 % by dof
+GATE_P = 0.001  # a model further from its trial's calibrations than chi-square's 99.9 % disagrees with it
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,8 @@ def _observations(tested: dict):
                          "the current its fit put there; a constant-command phase of two turns or more in the trial "
                          "would separate the two")
     se = np.array([float(cur["se_n"]), float(cur["se_e"])])
+    if not np.all(np.isfinite(se) & (se >= 0)):
+        raise ValueError(f"the trial's current has no standard errors ({cur!r})")
     q = t_quantile(0.975, max(float(cur.get("df") or 1), 1.0)) / 1.959964
     Sc = np.diag((q * se) ** 2)
     pairs, y, G, var = [], [], [], []
@@ -188,8 +190,9 @@ def _statistical_linearisation(model, z, H, Rinv, ok):
     ±1 sd along each principal axis of the posterior the last Jacobian gives. A direction
     whose effect grows faster than its slope (one read 0.1°, 2.2° and 9.1° per prior sd at
     steps of 0.05, 0.5 and 1 sd) is underrated by its local slope, and its draws then
-    disagree with the trial they were conditioned on (2 of 100 draws kept weight); the
-    secant over the posterior's own width counts it as the draws will meet it."""
+    disagree with the trial they were conditioned on (weighed by that agreement, 2 of 100
+    kept any weight); the secant over the posterior's own width counts it as the draws will
+    meet it."""
     for _ in range(SECANT_ITERATIONS):
         P = np.linalg.inv(H[ok].T @ Rinv @ H[ok] + np.eye(z.size))
         s, U = np.linalg.eigh((P + P.T) / 2)
@@ -221,11 +224,13 @@ def condition(params: VehicleParams, stderr: dict, log_cov: dict | None, tested:
     y, R = y[ok], R[np.ix_(ok, ok)]
     r0 = _residual(y, h0[ok])
     d2 = float(r0 @ np.linalg.solve(H0[ok] @ H0[ok].T + R, r0))
-    if not r0.size or d2 > GATE_CHI2_999[min(r0.size, len(GATE_CHI2_999)) - 1]:
+    from scipy.special import chdtri
+
+    if not r0.size or d2 > chdtri(r0.size, GATE_P):
         return Conditioned(params, log_cov, pairs, summary,
                            f"the model disagrees with its own trial's calibrations at the {len(pairs)} tested pair(s) "
                            f"beyond both uncertainties (chi-square {d2:.0f} on {r0.size}): no value to load from it; "
-                           "fit it again (a longer log, --arm if the geometry is known), or see where with --log",
+                           "fit it again (a longer log, --arm if the geometry is known); the checks say where",
                            disagrees=True)
     Rinv = np.linalg.inv(R)
     z, h1, H = _posterior_mode(model, y, Rinv, ok)

@@ -149,6 +149,8 @@ def _the_model_file_says_what_levels_may_claim(tmp_path, model):
     res = run_cli("levels", "--model", other, "--a0", "50,60", "--da", "15,20", "--samples", "20")
     assert res.returncode == 0, res.stderr
     assert res.stdout.count("UNDETERMINED: the model disagrees with its own trial") == 4
+    # and where: each pair the trial ran is checked (one whose model interval is ±28° wide allows 25°)
+    assert res.stdout.count("check a0 = ") == 3 and res.stdout.count("DISAGREE:") >= 2
     # a trial that measured no current: its calibrations hold whatever current there was, so
     # the model is not conditioned on them; it is checked against them, and where one of them
     # is 25° away that pair DISAGREEs and the others agree

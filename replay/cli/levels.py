@@ -224,11 +224,11 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
         cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
         if cond is not None and cond.note is None:
             params, log_cov = cond.params, cond.log_cov
-    # the model against its own trial's calibrations where it was not conditioned on them (the
-    # trial measured no current): a fit that put the drift into a current it could not bound
-    # disagreed with its trial by 3.9° at the one pair it ran, with an interval of ±1°
-    own = tested_cal["phases"] if tested_cal and not log_path and (cond is None or cond.note and not cond.disagrees) \
-        else []
+    # the model against its own trial's calibrations where it was not conditioned on them (no
+    # measured current, too few segments, a disagreement): the sample trial's fit, from 4
+    # segments, disagreed with its trial by 3.9° at the one pair it ran, with an interval of ±1°
+    applied = cond is not None and cond.note is None
+    own = tested_cal["phases"] if tested_cal and not log_path and not applied else []
     cal_phases = calibrated_phases(log_path) if log_path else [c for c in own if c.get("a0") is not None]
     extra = [(float(c["a0"]), float(c["da"])) for c in cal_phases]
     check_budget(len(grid) + len(extra), n, int(max_cycles))
