@@ -12,6 +12,22 @@ from sim import MEDUSA, HomingLaw, Mission, NominalLaw, simulate
 from sim.sensors import SensorConfig, sense
 
 
+def _ctrl_c_as_in_a_terminal() -> None:
+    """Tests send SIGINT to the processes they start, as Ctrl-C in a terminal would. A suite
+    started in the background of a shell without job control (`nohup bash .ci/run &`)
+    inherits SIGINT ignored, and every process it starts would too (an ignored signal stays
+    ignored across exec): the batch, the viewer and `--serve` then never saw the signal and
+    three tests timed out. A handled signal is reset to its default in a child, so Python's
+    own handler here gives every child the terminal's disposition."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+_ctrl_c_as_in_a_terminal()
+
+
 def pytest_sessionstart(session):
     """The project's own modules compiled to bytecode once, before pytest's workers start.
     Where PYTHONDONTWRITEBYTECODE is set (this machine sets it) no process writes .pyc, so
