@@ -84,15 +84,19 @@ def vehicles(n, base=30_000):
 
 
 def main() -> None:
+    global RATE
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=10)
     ap.add_argument("--samples", type=int, default=100)
     ap.add_argument("--seed-base", type=int, default=30_000,
                     help="the vehicles' seeds start here (VF_MODEL_SD was set on 30000+; 40000+ checks it)")
+    ap.add_argument("--controller-rate", type=float, default=RATE, help="the trial's controller [Hz] (and levels')")
+    ap.add_argument("--gps-rate", type=float, default=1.0, help="the trial's GPS fixes [Hz]")
     ap.add_argument("--keep", metavar="DIR", help="keep each vehicle's log and fitted model here, and reuse them when "
                     "they are there (to compare changes of `levels` alone on the same fits)")
     ap.add_argument("--csv", help="write each pair's errors and intervals (relative to the truth) here")
     args = ap.parse_args()
+    RATE = args.controller_rate
     rows, refused, undetermined, currents = [], [], [], []
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -103,7 +107,7 @@ def main() -> None:
             motion, cur = trial(v, rng)
             try:
                 if not (args.keep and model.exists()):
-                    write_mission_mcap(log, sense(motion, SensorConfig(gps_rate=1.0, gps_noise_m=0.5), seed=seed),
+                    write_mission_mcap(log, sense(motion, SensorConfig(gps_rate=args.gps_rate, gps_noise_m=0.5), seed=seed),
                                        1_780_308_000_000_000_000, "x", (38.7, -9.2), {"origin": [38.7, -9.2]}, 0.5)
                     run_cli("fit", log, "-o", model, "-q")
                 ci = json.loads(model.read_text())["fit"]["current_ci"]
@@ -111,7 +115,8 @@ def main() -> None:
                                  "z": [(2 * c - lo - hi) / (hi - lo) * 1.96 for (lo, hi), c in zip((ci["n"], ci["e"]), cur)],
                                  "err_mm_s": [1000 * ((lo + hi) / 2 - c) for (lo, hi), c in zip((ci["n"], ci["e"]), cur)]})
                 table = json.loads(run_cli("levels", "--model", model, "--a0", ",".join(map(str, A0S)), "--da",
-                                           ",".join(map(str, DAS)), "--samples", args.samples, "--json", "-q"))
+                                           ",".join(map(str, DAS)), "--samples", args.samples, "--controller-rate",
+                                           RATE, "--json", "-q"))
             except Refused as exc:
                 refused.append((seed, str(exc)))
                 continue

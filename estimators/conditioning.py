@@ -217,12 +217,18 @@ def condition(params: VehicleParams, stderr: dict, log_cov: dict | None, tested:
     model = _Model(params, names, C, pairs, controller_rate)
     if model.L.shape[1] == 0:
         return None
-    h0, H0 = model.linearised(np.zeros(model.L.shape[1]))
+    h0 = model.outputs([np.zeros(model.L.shape[1])])[0]
     summary = [{"a0": a0, "da": da, "calibrated_deg": float(y[2 * i]), "calibrated_v_f": math.exp(y[2 * i + 1]),
                 "model_deg": float(h0[2 * i]), "model_v_f": _exp(h0[2 * i + 1])} for i, (a0, da) in enumerate(pairs)]
-    ok = np.isfinite(h0)  # where the model has no limit cycle at a calibrated pair, nothing is compared
-    y, R = y[ok], R[np.ix_(ok, ok)]
-    r0 = _residual(y, h0[ok])
+    missing = [f"{a0:g}/{da:g}" for i, (a0, da) in enumerate(pairs) if not np.isfinite(h0[2 * i: 2 * i + 2]).all()]
+    if missing:  # the trial spiralled there and the model does not: it is not this vehicle's model
+        return Conditioned(params, log_cov, pairs, summary,
+                           f"the model has no limit cycle at {', '.join(missing)}, where its own trial spiralled: no "
+                           "value to load from it; fit it again (a longer log, --arm if the geometry is known)",
+                           disagrees=True)
+    H0 = model.linearised(np.zeros(model.L.shape[1]))[1]
+    ok = np.isfinite(h0)
+    r0 = _residual(y, h0)
     d2 = float(r0 @ np.linalg.solve(H0[ok] @ H0[ok].T + R, r0))
     from scipy.special import chdtri
 

@@ -24,6 +24,7 @@ N_EVENT_COLS = 5
 
 STATUS_OK = 0
 STATUS_EVENTS_TRUNCATED = 1
+STATUS_DIVERGED = 2  # the state left the finite numbers (a model too stiff for the step, or a hostile one)
 
 _EPS_T = 1e-9
 # No fastmath anywhere: reassociation and contraction let LLVM order the arithmetic
@@ -213,6 +214,16 @@ def run_one(p, s0, t0, n_out, out_dt, dt, ctrl_dt, cn, ce,
     given_p = np.nan
     given_s = np.nan
     while True:
+        if not (math.isfinite(t) and math.isfinite(s[0] + s[1] + s[2] + s[3] + s[4] + s[5])):
+            # Diverged: the rest of the run is not a number, and the loop ends here (a time of
+            # NaN never reaches its next sample: a fitted model with a yaw time constant of
+            # 0.05 s, under the continuous law, looped for ever).
+            for k in range(k_out, n_out):
+                out[k, 0] = t0 + k * out_dt
+                for i in range(1, out.shape[1]):
+                    out[k, i] = np.nan
+            status = STATUS_DIVERGED
+            break
         # Fault: from here on the starboard thruster is dead and the emergency law drives a_p.
         if phase == 0 and t >= fault_t - _EPS_T:
             phase = 1

@@ -87,6 +87,7 @@ class BatchResult:
     sliding: np.ndarray
     n_sliding: np.ndarray
     truncated: np.ndarray
+    diverged: np.ndarray  # the state left the finite numbers: the trajectory is NaN from there
 
     def trajectory(self, i: int) -> pd.DataFrame:
         df = pd.DataFrame(self.out[i], columns=TRAJ_COLUMNS)
@@ -97,6 +98,7 @@ class BatchResult:
         df.attrs["switch_events"] = {c: ev[:, j].tolist() for j, c in enumerate(_core.EVENT_COLS)}
         df.attrs["sliding_intervals"] = [tuple(map(float, row)) for row in self.sliding[i, :m]]
         df.attrs["events_truncated"] = bool(self.truncated[i])
+        df.attrs["diverged"] = bool(self.diverged[i])
         return df
 
 
@@ -177,7 +179,8 @@ def simulate_batch(
         _core.run_batch(P, S0, T0, n_out, out_dt, h, ctrl_dt, CUR, PRE_CODE, PRE_LP, FAULT, POST_CODE, POST_LP,
                         cat(cmd_t), cat(cmd_ap), cat(cmd_as), CMD,
                         0.5 * h if zeno_dwell is None else float(zeno_dwell), LAG, OUT, EV, SL, COUNTS)
-    return BatchResult(OUT, EV, COUNTS[:, 0], SL, COUNTS[:, 1], COUNTS[:, 2] != 0)
+    return BatchResult(OUT, EV, COUNTS[:, 0], SL, COUNTS[:, 1], COUNTS[:, 2] == _core.STATUS_EVENTS_TRUNCATED,
+                       COUNTS[:, 2] == _core.STATUS_DIVERGED)
 
 
 def simulate(

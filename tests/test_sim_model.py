@@ -254,3 +254,29 @@ def test_a_thrust_lag_is_a_dead_time_between_the_command_and_the_thrust():
     assert np.array_equal(a.a_p.to_numpy(), b.a_p.to_numpy())
     with pytest.raises(ValueError, match="discrete controller"):
         simulate(MEDUSA, ConstantLaw(60), duration=5.0, controller_rate=None, thrust_lag=0.3)
+
+
+def test_a_model_too_stiff_for_the_step_ends_as_not_a_number_and_does_not_hang():
+    """A fitted model's yaw time constant m_r / |N_r| of 0.05 s is under half the 0.1 s step,
+    outside RK4's stability, and the state runs off to infinity and NaN. Under the continuous
+    law a time of NaN never reached its next output sample and the kernel looped for ever
+    (`levels` hung on such a model). Now the run ends there: NaN rows, `diverged`. In a child
+    with a time limit, so that the old behaviour fails instead of hanging the suite."""
+    import subprocess
+    import sys
+
+    code = (
+        "import dataclasses, numpy as np\n"
+        "from sim import MEDUSA, DirectionLaw\n"
+        "from sim.simulate import Scenario, simulate_batch\n"
+        "p = dataclasses.replace(MEDUSA, L=0.297, m_u=52.3, m_v=32.56, m_r=0.2798, X_u=-1e-13, X_uu=-16.41,\n"
+        "                        Y_v=-23.04, Y_vv=-87.28, N_r=-5.642, N_rr=-1.235)\n"
+        "r = simulate_batch([Scenario(p, DirectionLaw(60, 25, 0.0)), Scenario(MEDUSA, DirectionLaw(60, 25, 0.0))],\n"
+        "                   30.0, controller_rate=None, output_rate=1.0, max_events=1000)\n"
+        "print(bool(r.diverged[0]), bool(r.diverged[1]), int(np.isnan(r.out[0, :, 1]).sum()),\n"
+        "      int(np.isfinite(r.out[1]).all()), float(r.out[0, -1, 0]))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-2000:]
+    stiff, medusa, nan_rows, medusa_finite, last_t = res.stdout.split()
+    assert (stiff, medusa, medusa_finite) == ("True", "False", "1")
+    assert int(nan_rows) >= 25 and float(last_t) == 30.0  # the rows after it are NaN, on their own times
