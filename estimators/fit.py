@@ -393,6 +393,21 @@ def _cycle_and_radius(params, levels, p, warnings):
     return lc_json, radius
 
 
+def check_loadable(params) -> None:
+    """A parameter the optimiser drove beyond any vehicle's (MAX_PARAM_MAGNITUDE) makes a model
+    file no command can load: a fit of a random vehicle's three-pair trial put the arm L at
+    1.7e8 m, where the Munk moment m_uv u v / L it carries is gone, and `levels` then refused
+    the file `fit -o` had just written. `fit -o` refuses to write it (TooLittleData)."""
+    from sim.params import MAX_PARAM_MAGNITUDE
+
+    for name, v in params.to_dict().items():
+        if not abs(v) <= MAX_PARAM_MAGNITUDE:
+            hint = ("give the arm from the geometry with --arm M" if name == "L" else
+                    "fix the scale by another parameter with --fix, or fit a longer log")
+            raise TooLittleData(f"the fit drove {name} to {v:.3g}, beyond any vehicle's ({MAX_PARAM_MAGNITUDE:g} in SI): "
+                                f"the log cannot identify it; {hint}")
+
+
 def _check_plausible(delay, radius, p, warnings) -> None:
     span = float(p.t[-1] - p.t[0]) if p.t.size else 0.0
     if abs(delay) > max(MAX_DELAY_S, MAX_DELAY_SHARE * span) or (radius is not None and not radius > MIN_RADIUS_M):
@@ -460,6 +475,10 @@ def fit(df: pd.DataFrame, fix: dict[str, float] | None = None, segment_s: float 
     nrmse = _nrmse(prob, sol, cur)
     lc_json, radius = _cycle_and_radius(params, levels, p, warnings)
     _check_plausible(delay, radius, p, warnings)
+    try:
+        check_loadable(params)
+    except TooLittleData as exc:
+        warnings.append(str(exc))
     return Fit(
         params=params, param_stderr=stderr, scale_fixed_by={fix_name: fix_value},
         current=cur, current_ci=((cur[0] - q * cn_se, cur[0] + q * cn_se), (cur[1] - q * ce_se, cur[1] + q * ce_se)),

@@ -423,3 +423,20 @@ def test_a_covariance_from_few_segments_has_no_more_directions_than_segments():
         res = rng.normal(size=k * 30)
         res -= J @ np.linalg.lstsq(J, res, rcond=None)[0]  # the residuals at the minimum: J' r = 0
         assert np.linalg.matrix_rank(_cluster_covariance(J, res, k), tol=1e-9) == min(k - 1, n)
+
+
+def test_fit_writes_no_model_file_that_the_other_commands_would_refuse():
+    """A fit of a random vehicle's trial drove the arm L to 1.7e8 m; `fit -o` wrote it and
+    `levels` refused the file (a parameter beyond 1e6 in SI is no vehicle's). The fit's
+    result carries the reason as a warning, and `fit -o` refuses to write (exit 3), naming
+    the parameter and the option that holds it."""
+    import dataclasses
+
+    from estimators.errors import TooLittleData
+    from estimators.fit import check_loadable
+    from sim.params import MAX_PARAM_MAGNITUDE
+
+    check_loadable(MEDUSA)
+    with pytest.raises(TooLittleData, match=r"drove L to 1\.7e\+08.*--arm"):
+        check_loadable(dataclasses.replace(MEDUSA, L=1.7e8))
+    assert 1.7e8 > MAX_PARAM_MAGNITUDE

@@ -108,6 +108,9 @@ def register(group):
                      progress=progress)
         progress("done")
         if out is not None:
+            from estimators.fit import check_loadable
+
+            estimate(check_loadable, f.params)  # no model file another command would refuse
             write_model(out, f, res.table)
         if as_json:
             emit_json(f.to_json())
