@@ -71,8 +71,8 @@ def fit_lines(f) -> list[str]:
     short = too_few_segments(f.param_log_cov)
     if short:
         lines.append(f"note: {short[0]} segments for {short[1]} unknowns: the standard errors cover at most "
-                     f"{short[0] - 1} directions of the model's uncertainty and understate it; `levels` gives no "
-                     f"interval from this model (a log of {short[1] + 1} segments or more would)")
+                     f"{short[0] - 1} directions of the model's uncertainty and understate it; `levels` calls "
+                     f"every pair of this model UNDETERMINED (a log of {short[1] + 1} segments or more would do)")
     return lines + [f"note: {w}" for w in f.warnings]
 
 
