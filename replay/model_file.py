@@ -92,7 +92,31 @@ def tested_calibrations(spec: str, option: str = "--model") -> dict | None:
             cur is None or isinstance(cur, dict)):
         raise BadInputError(f"{option} {spec}: tested_calibrations must be {{\"phases\": [{{...}}], \"current\": "
                             "{...} or null}; write the model again with `auv-replay fit -o`")
-    return {"phases": phases[:MAX_TESTED_PHASES], "current": cur}
+    phases = phases[:MAX_TESTED_PHASES]
+    for k, ph in enumerate(phases):
+        bad = _phase_field_wrong(ph)
+        if bad:
+            raise BadInputError(f"{option} {spec}: tested_calibrations.phases[{k}].{bad}; write the model again with "
+                                "`auv-replay fit -o`")
+    return {"phases": phases, "current": cur}
+
+
+def _phase_field_wrong(ph: dict) -> str | None:
+    """What is wrong with one stored calibration (its field and why), or None."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+    for name in ("a0", "da", "delta_psi_deg", "v_f", "course_deg"):
+        if not number(ph.get(name)):
+            return f"{name} must be a finite number, got {ph.get(name)!r}"
+    for name in ("a0", "da"):
+        if not 0 <= ph[name] <= 100:
+            return f"{name} is a command in % (0 to 100), got {ph[name]!r}"
+    for name in ("delta_psi_ci_deg", "v_f_ci"):
+        ci = ph.get(name)
+        if not (isinstance(ci, list) and len(ci) == 2 and all(number(v) for v in ci)):
+            return f"{name} must be [low, high] in finite numbers, got {ci!r}"
+    return None
 
 
 def fit_unconverged(spec: str) -> bool:

@@ -440,3 +440,20 @@ def test_fit_writes_no_model_file_that_the_other_commands_would_refuse():
     with pytest.raises(TooLittleData, match=r"drove L to 1\.7e\+08.*--arm"):
         check_loadable(dataclasses.replace(MEDUSA, L=1.7e8))
     assert 1.7e8 > MAX_PARAM_MAGNITUDE
+
+
+@pytest.mark.parametrize("field, value, says", [("a0", "x", "a0 must be a finite number"),
+                                                ("v_f_ci", [1.0], "v_f_ci must be [low, high]"),
+                                                ("da", 250.0, "da is a command in % (0 to 100)")])
+def test_a_damaged_stored_calibration_is_one_line_naming_its_field(tmp_path, field, value, says):
+    """A model file is input like any log: a stored calibration with a field of the wrong kind
+    was an internal error (ValueError, IndexError) in `levels`; now one line, exit 2."""
+    phase = {"a0": 45.0, "da": 15.0, "delta_psi_deg": -64.3, "delta_psi_ci_deg": [-64.7, -63.9], "v_f": 0.065,
+             "v_f_ci": [0.064, 0.066], "course_deg": -64.3}
+    phase[field] = value
+    model = tmp_path / "m.json"
+    model.write_text(json.dumps({"params": MEDUSA.to_dict(), "tested_levels": [[45, 15]],
+                                 "tested_calibrations": {"phases": [phase], "current": None}}))
+    res = run_cli("levels", "--model", model, "--a0", "45", "--da", "15", "--samples", "0")
+    assert res.returncode == 2 and says in res.stderr and f"phases[0].{field}" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
