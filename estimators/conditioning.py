@@ -32,12 +32,12 @@ import numpy as np
 from sim import VehicleParams
 from sim.analysis import limit_cycles
 
-from .levels import DPSI_MODEL_SD_DEG, VF_MODEL_SD, drawable
+from .levels import DPSI_MODEL_SD_DEG, VF_MODEL_SD, _wrap_deg, drawable
 from .smoothing import t_quantile
 
 # The model's own systematic error (levels.DPSI_MODEL_SD_DEG, VF_MODEL_SD) stands beside each
 # calibration's: a model cannot be made to agree with its trial more closely than that.
-STEP_SD = 0.05  # the Jacobian's step, in the fit's standard deviations (see _Model.linearised)
+STEP_SD = 0.05  # the Jacobian's step, in the fit's standard deviations (see _Model.jacobian)
 MAX_ITERATIONS = 6
 SECANT_ITERATIONS = 3
 GATE_P = 0.001  # a model further from its trial's calibrations than chi-square's 99.9 % disagrees with it
@@ -115,18 +115,18 @@ class _Model:
         runs = [(self.at(z), a0, da) for z in zs for a0, da in self.pairs]
         return _outputs(limit_cycles(runs, controller_rate=self.rate if rate == "trial" else rate), len(self.pairs))
 
-    def linearised(self, z, V=None):
-        """h(z) under the trial's controller, and its Jacobian by central differences along the
-        columns of V (±STEP_SD in each whitened direction by default), under a continuous
-        controller: a discrete one's limit cycle moves by tenths of a degree with its tick
-        phase, which a small step would magnify into the slope."""
+    def jacobian(self, z, V=None):
+        """The outputs' Jacobian at z by central differences along the columns of V (±STEP_SD
+        in each whitened direction by default), under a continuous controller: a discrete
+        one's limit cycle moves by tenths of a degree with its tick phase, which a small step
+        would magnify into the slope."""
         d = self.L.shape[1]
         V = np.eye(d) * STEP_SD if V is None else V
         out = self.outputs([z + V[:, j] for j in range(d)] + [z - V[:, j] for j in range(d)], rate=None)
         diff = out[:d] - out[d:]
-        diff[:, 0::2] = _wrap(diff[:, 0::2])
+        diff[:, 0::2] = _wrap_deg(diff[:, 0::2])
         D = np.where(np.isfinite(diff), diff / 2, 0.0).T  # per unit of each column of V
-        return self.outputs([z])[0], D @ np.linalg.pinv(V)
+        return D @ np.linalg.pinv(V)
 
 
 def _outputs(cyc, m) -> np.ndarray:
@@ -143,49 +143,46 @@ def _exp(v) -> float | None:
     return float(math.exp(v)) if math.isfinite(v) else None
 
 
-def _wrap(d):
-    return (np.asarray(d) + 180.0) % 360.0 - 180.0
-
-
 def _residual(y, h):
     r = y - h
-    r[..., 0::2] = _wrap(r[..., 0::2])
+    r[..., 0::2] = _wrap_deg(r[..., 0::2])
     return r
 
 
-def _posterior_mode(model, y, Rinv, ok):
-    """The minimum of |z|² + r(z)' R⁻¹ r(z) by scipy's trust-region least squares (a
-    Gauss-Newton step overshoots along a direction whose effect grows faster than its slope:
-    one went from chi-square 8.2 to 105). Returns z, h(z) and the Jacobian there."""
+def _posterior_mode(model, y, Rinv, h0, H0):
+    """The minimum of |z|² + r(z)' R⁻¹ r(z) by scipy's trust-region least squares, from z = 0
+    where the outputs are h0 and their Jacobian H0 (a Gauss-Newton step overshoots along a
+    direction whose effect grows faster than its slope: one went from chi-square 8.2 to 105).
+    Returns z, h(z) and the Jacobian there."""
     from scipy.optimize import least_squares
 
     W = np.linalg.cholesky(Rinv).T  # r' R⁻¹ r = |W r|²
-    memo = {}
+    z0 = np.zeros(model.L.shape[1])
+    memo = {z0.tobytes(): H0}
 
-    def lin(z):
+    def jacobian(z):
         key = z.tobytes()
         if key not in memo:
             memo.clear()
-            memo[key] = model.linearised(z)
+            memo[key] = model.jacobian(z)
         return memo[key]
 
     def fun(z):
-        return np.r_[z, W @ _residual(y, model.outputs([z])[0][ok])]
+        return np.r_[z, W @ _residual(y, model.outputs([z])[0])]
 
-    def jac(z):
-        return np.vstack([np.eye(z.size), -W @ lin(z)[1][ok]])
-
-    z0 = np.zeros(model.L.shape[1])
+    f0 = np.r_[z0, W @ _residual(y, h0)]
     try:
-        sol = least_squares(fun, z0, jac=jac, method="trf", max_nfev=MAX_ITERATIONS * 5, xtol=1e-4, ftol=1e-4)
-        z = sol.x if 2 * sol.cost < float(fun(z0) @ fun(z0)) else z0
+        sol = least_squares(fun, z0, jac=lambda z: np.vstack([np.eye(z.size), -W @ jacobian(z)]), method="trf",
+                            max_nfev=MAX_ITERATIONS * 5, xtol=1e-4, ftol=1e-4)
+        z = sol.x if 2 * sol.cost < float(f0 @ f0) else z0
     except (ValueError, np.linalg.LinAlgError):
         z = z0
-    h, H = lin(z)
-    return z, h, H
+    if not z.any():
+        return z0, h0, H0
+    return z, model.outputs([z])[0], jacobian(z)
 
 
-def _statistical_linearisation(model, z, H, Rinv, ok):
+def _statistical_linearisation(model, z, H, Rinv):
     """The Jacobian as secants over the posterior's own spread, iterated: central differences
     ±1 sd along each principal axis of the posterior the last Jacobian gives. A direction
     whose effect grows faster than its slope (one read 0.1°, 2.2° and 9.1° per prior sd at
@@ -194,9 +191,9 @@ def _statistical_linearisation(model, z, H, Rinv, ok):
     kept any weight); the secant over the posterior's own width counts it as the draws will
     meet it."""
     for _ in range(SECANT_ITERATIONS):
-        P = np.linalg.inv(H[ok].T @ Rinv @ H[ok] + np.eye(z.size))
+        P = np.linalg.inv(H.T @ Rinv @ H + np.eye(z.size))
         s, U = np.linalg.eigh((P + P.T) / 2)
-        H = model.linearised(z, U * np.sqrt(np.clip(s, STEP_SD**2, None)))[1]
+        H = model.jacobian(z, U * np.sqrt(np.clip(s, STEP_SD**2, None)))
     return H
 
 
@@ -226,10 +223,9 @@ def condition(params: VehicleParams, stderr: dict, log_cov: dict | None, tested:
                            f"the model has no limit cycle at {', '.join(missing)}, where its own trial spiralled: no "
                            "value to load from it; fit it again (a longer log, --arm if the geometry is known)",
                            disagrees=True)
-    H0 = model.linearised(np.zeros(model.L.shape[1]))[1]
-    ok = np.isfinite(h0)
+    H0 = model.jacobian(np.zeros(model.L.shape[1]))
     r0 = _residual(y, h0)
-    d2 = float(r0 @ np.linalg.solve(H0[ok] @ H0[ok].T + R, r0))
+    d2 = float(r0 @ np.linalg.solve(H0 @ H0.T + R, r0))
     from scipy.special import chdtri
 
     if not r0.size or d2 > chdtri(r0.size, GATE_P):
@@ -239,11 +235,11 @@ def condition(params: VehicleParams, stderr: dict, log_cov: dict | None, tested:
                            "fit it again (a longer log, --arm if the geometry is known); the checks say where",
                            disagrees=True)
     Rinv = np.linalg.inv(R)
-    z, h1, H = _posterior_mode(model, y, Rinv, ok)
+    z, h1, H = _posterior_mode(model, y, Rinv, h0, H0)
     for i, row in enumerate(summary):
         row["conditioned_deg"], row["conditioned_v_f"] = float(h1[2 * i]), _exp(h1[2 * i + 1])
-    H = _statistical_linearisation(model, z, H, Rinv, ok)
-    A = H[ok].T @ Rinv @ H[ok] + np.eye(z.size)
+    H = _statistical_linearisation(model, z, H, Rinv)
+    A = H.T @ Rinv @ H + np.eye(z.size)
     post = model.at(z)
     C_post = model.L @ np.linalg.inv(A) @ model.L.T
     out = {"names": names, "matrix": C_post.tolist(), "dof": (log_cov or {}).get("dof")}
