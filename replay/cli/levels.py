@@ -220,7 +220,8 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     cond = None
     tested_cal = tested_calibrations(spec) if param_sd is None else None
     short = lv.too_few_segments(log_cov) if param_sd is None else None
-    if tested_cal and log_cov and n and not fit_unconverged(spec) and short is None:
+    unconverged = param_sd is None and fit_unconverged(spec)
+    if tested_cal and log_cov and n and not unconverged and short is None:
         cond = estimate(condition, params, stderr, log_cov, tested_cal, rate)
         if cond is not None and cond.note is None:
             params, log_cov = cond.params, cond.log_cov
@@ -235,7 +236,7 @@ def compute(spec, opt, a0_spec, da_spec, controller_rate, samples, param_sd, see
     rows_all = estimate(lv.table, params, grid + extra, stderr, n, int(seed), rate, log_cov,
                         done=counting("levels: ", "limit cycles"))
     rows, check_rows = rows_all[:len(grid)], rows_all[len(grid):]
-    if fit_unconverged(spec) and param_sd is None:
+    if unconverged:
         lv.mark_unconverged(rows)
     elif short is not None:
         lv.mark_too_few_segments(rows, *short)
