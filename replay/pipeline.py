@@ -26,8 +26,9 @@ class Metrics:
     closest_approach_m: float
     final_radius_m: float
     last_switch_s: float | None
-    switches: int
+    switches: int  # over the whole run: once it circles the target, as chaotic as the orbit
     distance_m: float
+    switches_to_radius: int | None  # on the way in, up to the radius (None: never reached)
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -180,6 +181,7 @@ def run_metrics(t, x, y, a_p, target, radius, switch_times, smooth_dt=None) -> M
         last_switch_s=float(switch_times[-1]) if switch_times.size else None,
         switches=int(switch_times.size),
         distance_m=float(np.nansum(step)),
+        switches_to_radius=int(np.count_nonzero(switch_times <= t[inside[0]])) if inside.size else None,
     )
 
 

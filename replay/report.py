@@ -121,7 +121,8 @@ def replay_sections(res, prov: Provenance) -> tuple[str, str, list]:
         ["closest approach"] + [f"{x.closest_approach_m:.1f} m" for x in m],
         ["final orbit radius"] + [f"{x.final_radius_m:.1f} m" for x in m],
         ["last switch"] + [_fmt_s(x.last_switch_s) for x in m],
-        ["switches"] + [f"{x.switches}" for x in m],
+        [f"switches to {res.radius_m:g} m"] + ["never" if x.switches_to_radius is None else f"{x.switches_to_radius}"
+                                               for x in m],
         ["distance travelled"] + [f"{x.distance_m:.0f} m" for x in m],
     ]
     c = res.controller

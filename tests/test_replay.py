@@ -41,8 +41,24 @@ def test_replay_json_has_the_documented_keys(replayed):
             "what_if", "explanations"} <= set(out)
     for run in ("logged", "predicted", "open_loop"):
         assert set(out[run]) == {"time_to_radius_s", "closest_approach_m", "final_radius_m", "last_switch_s",
-                                 "switches", "distance_m"}
+                                 "switches", "distance_m", "switches_to_radius"}
+        assert out[run]["switches_to_radius"] <= out[run]["switches"]
     assert set(out["target"]) == {"n", "e", "lat", "lon"} and set(out["controller"]) == {"a0", "da", "dpsi_deg", "rate_hz"}
+
+
+def test_the_switches_on_the_way_in_are_those_up_to_the_first_row_inside_the_radius():
+    """A straight run at 1 m/s from 30 m out reaches 10 m at t = 20 s: of switches at 5, 19.5,
+    20, 20.5 and 40 s, three are on the way in (the one at the arrival row counts); a run that
+    never arrives has no such count."""
+    from replay.pipeline import run_metrics
+
+    t = np.arange(0.0, 50.0, 0.5)
+    x = 30.0 - t
+    sw = np.array([5.0, 19.5, 20.0, 20.5, 40.0])
+    met = run_metrics(t, x, np.zeros_like(t), np.zeros_like(t), (0.0, 0.0), 10.0, sw)
+    assert met.time_to_radius_s == 20.0 and met.switches == 5 and met.switches_to_radius == 3
+    never = run_metrics(t, x + 100.0, np.zeros_like(t), np.zeros_like(t), (0.0, 0.0), 10.0, sw)
+    assert never.time_to_radius_s is None and never.switches_to_radius is None
 
 
 def test_the_fault_and_the_onboard_controller_are_found(replayed):

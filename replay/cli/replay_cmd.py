@@ -191,7 +191,8 @@ def summary_lines(res, rate, radius) -> list[str]:
         row("closest approach", "closest_approach_m", "m", num=1),
         row("final orbit radius", "final_radius_m", "m", num=1),
         row("last switch", "last_switch_s"),
-        f"{'switches':<24}{lg.switches:>12}{pr.switches:>12}{ol.switches:>12}",
+        f"{f'switches to {radius:g} m':<24}" + "".join(f"{'never' if m.switches_to_radius is None else m.switches_to_radius:>12}"
+                                                     for m in (lg, pr, ol)),
         row("distance travelled", "distance_m", "m", num=0),
         f"position RMSE over the first {res.rmse_periods} periods: {res.position_rmse_m:.1f} m",
     ]
