@@ -166,8 +166,12 @@ def _the_model_file_says_what_levels_may_claim(tmp_path, model):
     j = json.loads(res.stdout)
     assert not j["conditioning"]["applied"] and "measured no current" in j["conditioning"]["note"]
     assert j["checks_against"] == "the model's own trial"
-    assert [(c["a0"], c["da"], c["agrees"]) for c in j["consistency"]] == \
-        [(float(a), float(d), (a, d) != PAIRS[1]) for a, d in PAIRS]
+    assert [(c["a0"], c["da"]) for c in j["consistency"]] == [(float(a), float(d)) for a, d in PAIRS]
+    # in Δψ, the pair moved by 25° disagrees and the others agree (their V_f may or may not:
+    # unconditioned, the model's V_f at 75/20 was 3.4 % from the truth on one processor, a
+    # hair beyond its 20-draw interval, and within it on another)
+    assert [abs(c["difference_deg"]) <= c["limit_deg"] for c in j["consistency"]] == [p != PAIRS[1] for p in PAIRS]
+    assert not j["consistency"][1]["agrees"]
     # the same model, its covariance said to come from 4 segments: it bounds at most 3 of its
     # 13 unknowns' directions, so no pair has an interval that bounds anything
     data = json.loads(model.read_text())
