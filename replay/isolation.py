@@ -1,14 +1,21 @@
-"""Each log of a batch in a child process of its own, so that a hostile log costs that child,
-never the worker: a timeout kills it, an address-space cap bounds it, a crash is a row.
+"""The logs of a batch in child processes, so that a hostile log costs a child, never the
+worker: a timeout kills it, an address-space cap bounds it, a crash is a row.
 
 The child is forked from multiprocessing's forkserver, which has imported the project and its
 libraries once (numpy, pandas, scipy, numba, the readers, the estimators; `_forkserver_preload`)
 and frozen them out of the collector: a child started with `python -m` spent about 1.4 s of
-every log importing them. The next log's child is forked while a log runs (`_Spares`), and
-each child runs one log only. Where a forkserver cannot be
-had (a daemonic process, as the workers of a plain `dask worker` are, may not have children
-of multiprocessing's), or AUV_REPLAY_BATCH_SUBPROCESS=1 asks for it, the child is a new
-interpreter, `python -m replay.cli.child`, as before."""
+every log importing them. A child runs logs one after another, up to MAX_LOGS_PER_CHILD, each
+with its own output files and under the one cap (`_Spares`): a forked child's first log wrote
+to about 4,600 of the forkserver's pages (each a copy, 3-5 us on this VM) and its second to
+about 220, and a fork and an exit of the 122 MB image cost 20 ms, so one log a child spent
+more on the child than on the log. What stays per log: a timeout or a death ends that child
+alone (the logs after it get another); a log that fails in a child that ran others first (an
+internal error, a signal, the memory cap) is run again in a fresh child, so that its row is
+what the log alone gives; a child that has grown by more than GROWTH_SLACK is replaced, so
+that the next log has its --memory-limit. The next new child is forked while a log runs.
+Where a forkserver cannot be had (a daemonic process, as the workers of a plain `dask
+worker` are, may not have children of multiprocessing's), or AUV_REPLAY_BATCH_SUBPROCESS=1
+asks for it, each log's child is a new interpreter, `python -m replay.cli.child`, as before."""
 from __future__ import annotations
 
 import multiprocessing
@@ -70,20 +77,48 @@ def _start(p) -> None:
             os.environ["OPENBLAS_NUM_THREADS"] = old
 
 
+MAX_LOGS_PER_CHILD = 16  # logs one child runs, one after another, before a fresh one takes over
+GROWTH_SLACK = 256 * 2**20  # bytes of address space (and of memory) a child may gain over its start and go on
+MAX_IDLE = 4  # idle children a process keeps (one a thread that runs logs)
+
+
 def _waiting_child(conn) -> None:
-    """A forked child that waits for its log: (argv, memory limit, stdout path, stderr path)
-    from `conn`, then runs it; the pipe closed first (its parent gone, or done) ends it."""
-    try:
-        argv, memory_limit, out_path, err_path = conn.recv()
-    except (EOFError, OSError):
-        return
-    conn.close()
-    _child(argv, memory_limit, out_path, err_path)
+    """A forked child that runs logs one after another: each job (argv, memory limit, stdout
+    path, stderr path) from `conn`, its exit code and whether the child goes on sent back.
+    It ends when its pipe closes (its parent gone, or done with it), after
+    MAX_LOGS_PER_CHILD logs, or once it has grown by more than GROWTH_SLACK (what a log left
+    behind must not take from the next one's --memory-limit)."""
+    base = None
+    for _ in range(MAX_LOGS_PER_CHILD):
+        try:
+            job = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):  # Ctrl-C reaches an idle child too: it just ends
+            return
+        code = _child(*job, capped=base is not None)
+        if base is None:
+            base = _sizes()
+        grown = max(now - then for now, then in zip(_sizes(), base))
+        goes_on = grown <= GROWTH_SLACK
+        try:
+            conn.send((code, goes_on))
+        except OSError:
+            return
+        if not goes_on:
+            return
 
 
-def _child(argv: list[str], memory_limit: int, out_path: str, err_path: str) -> None:
-    """In the forked child: its output to the two files, the environment a batch child runs
-    with, then the command (replay.cli.child, which exits with its code)."""
+def _sizes() -> tuple[int, int]:
+    """(address space, resident memory) in bytes, from /proc/self/statm."""
+    import resource
+
+    with open("/proc/self/statm") as f:
+        size, resident = (int(v) for v in f.read().split()[:2])
+    return size * resource.getpagesize(), resident * resource.getpagesize()
+
+
+def _child(argv: list[str], memory_limit: int, out_path: str, err_path: str, capped: bool = False) -> int:
+    """In the forked child: its output to the job's two files, the environment a batch child
+    runs with, the address-space cap (at its first log), then the command; its exit code."""
     import importlib
     import warnings
 
@@ -97,41 +132,73 @@ def _child(argv: list[str], memory_limit: int, out_path: str, err_path: str) -> 
     # command line imports it; the forkserver has it loaded (runpy compiled its source again
     # in every child, 5 ms, where no .pyc is written)
     sys.argv = ["replay.cli.child", *argv]
-    importlib.import_module("replay.cli.child").main(argv)
+    child = importlib.import_module("replay.cli.child")
+    if not capped:
+        child.cap_address_space(argv[0] if argv else "")
+    return child.run_job(argv)
+
+
+class _Child:
+    """A forked child and its end of the pipe; `key`: the command and memory limit it runs
+    logs of (its cap is set at its first log), `logs`: how many it has run."""
+
+    def __init__(self, process, conn):
+        self.process, self.conn = process, conn
+        self.key = None
+        self.logs = 0
+
+    def end(self, on_exit=None) -> None:
+        """The child gone: killed if it still runs, waited for, its temporary files removed."""
+        self.conn.close()
+        p = self.process
+        p.join(5.0)  # one that was told no more (its pipe closed) or has finished exits by itself
+        if p.is_alive():
+            p.kill()
+            p.join()
+        if on_exit is not None:
+            on_exit(p.pid)
+        p.close()
 
 
 class _Spares:
-    """One child forked ahead, waiting for its log, so that the fork and the child's start
-    (about 20 ms) happen while the previous log runs, not before the next. Each child still
-    runs one log only. A lock: a worker's threads may run logs side by side."""
+    """Children for the logs: an idle one that has run logs of the same command and memory
+    limit, else one forked ahead (so that the fork and the child's start, about 20 ms,
+    happen while the previous log runs, not before the next), else a new one. A lock: a
+    worker's threads may run logs side by side, each in a child of its own."""
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.ready = None
+        self.ready = None  # a fresh child, forked ahead
+        self.idle: list[_Child] = []
 
-    def _fork(self):
-        reader, writer = multiprocessing.Pipe(duplex=False)
-        # daemonic: an idle spare is ended with its parent (a Dask worker's exit), not waited for
-        p = _forkserver().Process(target=_waiting_child, args=(reader,), daemon=True)
+    def _fork(self) -> _Child:
+        mine, theirs = multiprocessing.Pipe(duplex=True)
+        # daemonic: an idle child is ended with its parent (a Dask worker's exit), not waited for
+        p = _forkserver().Process(target=_waiting_child, args=(theirs,), daemon=True)
         _start(p)
-        reader.close()
-        return p, writer
+        theirs.close()
+        return _Child(p, mine)
 
-    def start(self, job):
-        """A child running `job`: the spare, or a new child if there is none or it has died."""
+    def take(self, key, fresh: bool) -> _Child:
+        """A child for a log of `key`: an idle one of the same key (unless `fresh`), the one
+        forked ahead, or a new one."""
         with self.lock:
-            got, self.ready = self.ready, None
-        p, conn = got or self._fork()
-        try:
-            conn.send(job)
-        except OSError:  # the spare died meanwhile (a kill from outside): a new child instead
-            conn.close()
-            p.join()
-            p.close()
-            p, conn = self._fork()
-            conn.send(job)
-        conn.close()
-        return p
+            found = None if fresh else next((c for c in self.idle if c.key == key), None)
+            if found is not None:
+                self.idle.remove(found)
+            else:
+                found, self.ready = self.ready, None
+        child = found or self._fork()
+        child.key = key
+        return child
+
+    def give_back(self, child: _Child) -> None:
+        with self.lock:
+            self.idle.append(child)
+            extra = self.idle[:-MAX_IDLE] if len(self.idle) > MAX_IDLE else []
+            del self.idle[:len(extra)]
+        for c in extra:  # the oldest, of another command or limit, say
+            c.end()
 
     def refill(self) -> None:
         with self.lock:
@@ -142,34 +209,69 @@ class _Spares:
             if self.ready is None:
                 self.ready, spare = spare, None
         if spare is not None:  # another thread filled it meanwhile
-            spare[1].close()
+            spare.end()
 
 
 _spares = _Spares()
 
+# a log's outcome in a child that had run others first, which only the log itself should
+# decide: it is run again in a fresh child (an internal error, a signal or the memory cap
+# could come from what the earlier logs left, and must not)
+_VERIFY_ALONE = {1}
+
 
 def run_child(argv: list[str], timeout: float, memory_limit: int, on_exit=None):
     """(exit code, or None after a timeout; stdout; stderr) of `replay.cli.child ARGV` in a
-    child of its own. `on_exit(pid)` is called once the child is gone (its temporary files)."""
+    child process: one forked from the forkserver that has run at most MAX_LOGS_PER_CHILD - 1
+    logs before, each with its own output files and the same --memory-limit; one that fails
+    after others did is run again in a fresh child, so a log's row is what the log alone
+    gives. `on_exit(pid)` is called once each log is done (its temporary files)."""
     if not forkserver_usable():
         return _run_interpreter(argv, timeout, memory_limit, on_exit)
+    code, out, err, after_others = _in_child(argv, timeout, memory_limit, on_exit, fresh=False)
+    if after_others and code is not None and (code < 0 or code in _VERIFY_ALONE):
+        code, out, err, _ = _in_child(argv, timeout, memory_limit, on_exit, fresh=True)
+    return code, out, err
+
+
+def _in_child(argv, timeout, memory_limit, on_exit, fresh: bool):
     with tempfile.TemporaryDirectory(prefix="auv-replay-child.") as d:
         out, err = Path(d) / "out", Path(d) / "err"
         out.touch()
         err.touch()
-        p = _spares.start((argv, memory_limit, str(out), str(err)))
+        job = (argv, memory_limit, str(out), str(err))
+        child = _spares.take((argv[0] if argv else "", int(memory_limit)), fresh)
         try:
-            _spares.refill()  # the next log's child forks while this one runs
-            p.join(timeout)
-            code = None if p.is_alive() else p.exitcode
+            child.conn.send(job)
+        except OSError:  # it died meanwhile (a kill from outside): a new child instead
+            child.end(on_exit)
+            child = _spares.take(child.key, fresh=True)
+            child.conn.send(job)
+        after_others = child.logs > 0
+        goes_on = False
+        code = None
+        try:
+            if child.logs == 0:
+                _spares.refill()  # the next new child forks while this log runs
+            if child.conn.poll(timeout):
+                try:
+                    code, goes_on = child.conn.recv()
+                except (EOFError, OSError):  # it died: its exit code (a signal's, negative)
+                    child.process.join()
+                    code = child.process.exitcode
+            child.logs += 1
+            # a child whose log failed other than as bad input or too little data is not reused
+            goes_on = goes_on and code in (0, 2, 3) and child.logs < MAX_LOGS_PER_CHILD
         finally:  # a timeout, or Ctrl-C / SIGTERM in this process: the child goes too
-            if p.is_alive():
-                p.kill()
-                p.join()
-            if on_exit is not None:
-                on_exit(p.pid)
-            p.close()
-        return code, out.read_text(errors="replace"), err.read_text(errors="replace")
+            if goes_on:
+                if on_exit is not None:
+                    on_exit(child.process.pid)
+                _spares.give_back(child)
+            else:
+                if code is None and child.process.is_alive():
+                    child.process.kill()
+                child.end(on_exit)
+        return code, out.read_text(errors="replace"), err.read_text(errors="replace"), after_others
 
 
 def _run_interpreter(argv, timeout, memory_limit, on_exit):

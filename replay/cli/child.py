@@ -38,11 +38,19 @@ def cap_address_space(command: str) -> None:
 
 def main(argv: list[str]) -> None:
     cap_address_space(argv[0] if argv else "")
+    sys.exit(run_job(argv))
+
+
+def run_job(argv: list[str]) -> int:
+    """One log's command (`CMD [options] -- LOG...`): its JSON, with the log's provenance, on
+    stdout; its exit code returned. A forked child runs several, one after another
+    (replay.isolation), so nothing of one is left for the next: the reader's hook is removed
+    and both streams are flushed."""
     from .. import logs
     from ..batch import jsonable, log_provenance
     from .app import main as cli_main
 
-    seen = []
+    seen: list = []
     logs.on_open.append(seen.append)
     buf = io.StringIO()
     code = 0
@@ -51,6 +59,8 @@ def main(argv: list[str]) -> None:
             cli_main([argv[0], "--json", "-q", *argv[1:]])  # before the "--" that ends the options
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        logs.on_open.remove(seen.append)
     text = buf.getvalue().strip()
     try:
         out = json.loads(text) if text else {}
@@ -60,7 +70,8 @@ def main(argv: list[str]) -> None:
         out["_log"] = log_provenance(seen[-1])
     print(json.dumps(out, allow_nan=False, default=jsonable))
     sys.stdout.flush()
-    sys.exit(code)
+    sys.stderr.flush()
+    return code
 
 
 if __name__ == "__main__":
