@@ -167,7 +167,7 @@ def run_task(command: str, unit: list[str], args: list[str], timeout: float, mem
         if upload:  # the bytes came with the task: a worker that cannot read the client's paths
             tmp, paths = _unpack_upload(upload)
         extra = list(args) + _output_options(command, unit, tmp, rrd_dir, report_dir)
-        from .isolation import run_child
+        from .isolation import memory_failure, run_child
 
         # the logs after "--": a log named "-x.csv" is a path, not an option
         code, out_s, err_s = run_child([command, *extra, "--", *paths], timeout, memory_limit,
@@ -185,14 +185,7 @@ def run_task(command: str, unit: list[str], args: list[str], timeout: float, mem
         err = [ln for ln in err_s.strip().splitlines() if ln.strip()]
         status = STATUS_BY_EXIT.get(code, "internal")
         message = re.sub(r"^auv-replay: (error|internal error|ERROR|WARNING): ", "", err[-1]) if err and code != 0 else ""
-        # under the cap a shared library that cannot be mapped fails its import: scipy says
-        # only "extension modules cannot be imported", which counts as memory too
-        # (the dynamic loader says "cannot map zero-fill pages" or "failed to map segment" for a
-        # library it cannot map under the cap, depending on which segment fails first)
-        err_l = err_s.lower()
-        out_of_memory = any(s in err_l for s in ("memoryerror", "std::bad_alloc", "into memory", "out of memory",
-                                                 "cannot allocate memory", "failed to map segment",
-                                                 "cannot map zero-fill pages", "extension modules cannot be imported"))
+        out_of_memory = memory_failure(err_s)
         if code < 0 or (out_of_memory and memory_limit > 0):
             status = "memory" if out_of_memory or code == -9 else f"signal {-code}"
             message = (f"over the --memory-limit of {memory_limit / 2**20:,.0f} MiB ({message})" if status == "memory"

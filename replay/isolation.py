@@ -89,14 +89,16 @@ def _waiting_child(conn) -> None:
     MAX_LOGS_PER_CHILD logs, or once it has grown by more than GROWTH_SLACK (what a log left
     behind must not take from the next one's --memory-limit)."""
     base = None
-    for _ in range(MAX_LOGS_PER_CHILD):
+    for k in range(MAX_LOGS_PER_CHILD):
         try:
             job = conn.recv()
-        except (EOFError, OSError, KeyboardInterrupt):  # Ctrl-C reaches an idle child too: it just ends
+        except BaseException:  # noqa: BLE001 (its pipe closed; Ctrl-C or SIGTERM reach an idle child too: it ends)
             return
-        code = _child(*job, capped=base is not None)
-        if base is None:
-            base = _sizes()
+        code = _child(*job, capped=k > 0)
+        # from the end of the first log: what any log reserves (the readers' thread pools and
+        # allocator arenas, about 1.2 GB of address space and 40 MB resident for a CSV) is
+        # then in place, and a fresh child's log pays it within its cap as well
+        base = base or _sizes()
         grown = max(now - then for now, then in zip(_sizes(), base))
         goes_on = grown <= GROWTH_SLACK
         try:
@@ -214,10 +216,25 @@ class _Spares:
 
 _spares = _Spares()
 
-# a log's outcome in a child that had run others first, which only the log itself should
-# decide: it is run again in a fresh child (an internal error, a signal or the memory cap
-# could come from what the earlier logs left, and must not)
-_VERIFY_ALONE = {1}
+MEMORY_FAILURES = ("memoryerror", "std::bad_alloc", "into memory", "out of memory", "cannot allocate memory",
+                   "failed to map segment", "cannot map zero-fill pages", "extension modules cannot be imported")
+
+
+def memory_failure(stderr: str) -> bool:
+    """Whether a child's stderr says it ran out of memory. Under the cap a shared library that
+    cannot be mapped fails its import: scipy says only "extension modules cannot be
+    imported", which counts as memory too (the dynamic loader says "cannot map zero-fill
+    pages" or "failed to map segment" for a library it cannot map, depending on which segment
+    fails first)."""
+    err = stderr.lower()
+    return any(s in err for s in MEMORY_FAILURES)
+
+
+def _decided_by_the_log_alone(code: int | None, stderr: str) -> bool:
+    """Whether a log's outcome in a child that ran others first is the log's own: not an
+    internal error, a signal or running out of memory, which what the earlier logs left
+    could have caused (such a log runs again in a fresh child)."""
+    return code is None or (code >= 0 and code != 1 and not memory_failure(stderr))
 
 
 def run_child(argv: list[str], timeout: float, memory_limit: int, on_exit=None):
@@ -229,7 +246,7 @@ def run_child(argv: list[str], timeout: float, memory_limit: int, on_exit=None):
     if not forkserver_usable():
         return _run_interpreter(argv, timeout, memory_limit, on_exit)
     code, out, err, after_others = _in_child(argv, timeout, memory_limit, on_exit, fresh=False)
-    if after_others and code is not None and (code < 0 or code in _VERIFY_ALONE):
+    if after_others and not _decided_by_the_log_alone(code, err):
         code, out, err, _ = _in_child(argv, timeout, memory_limit, on_exit, fresh=True)
     return code, out, err
 

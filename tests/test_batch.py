@@ -600,17 +600,19 @@ def test_a_child_runs_logs_in_turn_each_as_it_would_alone(tmp_path):
 
 def test_a_log_that_fails_after_others_is_run_again_alone(monkeypatch):
     """An internal error or a signal in a child that ran other logs first could come from what
-    they left: such a log runs again in a fresh child, and its row is that run's; a log that
-    fails in a fresh child, or fails as bad input after others, is not run twice."""
+    they left, as could running out of memory: such a log runs again in a fresh child, and its
+    row is that run's; a log that fails in a fresh child, or fails as bad input after others,
+    is not run twice."""
     from replay import isolation
 
     calls = []
 
     def fake(argv, timeout, memory_limit, on_exit, fresh):
         calls.append(fresh)
-        outcome = {"crash-after-others": (-11, True), "bad-after-others": (2, True), "crash-alone": (-11, False)}
-        code, after_others = outcome[argv[0]]
-        return (0 if fresh else code), "out", "err", after_others and not fresh
+        outcome = {"crash-after-others": (-11, True, ""), "bad-after-others": (2, True, ""),
+                   "crash-alone": (-11, False, ""), "memory-after-others": (2, True, "too large to read into memory")}
+        code, after_others, err = outcome[argv[0]]
+        return (0, "out", "err", False) if fresh else (code, "out", err, after_others)
 
     monkeypatch.setattr(isolation, "forkserver_usable", lambda: True)
     monkeypatch.setattr(isolation, "_in_child", fake)
@@ -619,3 +621,5 @@ def test_a_log_that_fails_after_others_is_run_again_alone(monkeypatch):
     assert isolation.run_child(["bad-after-others"], 10, 0)[0] == 2 and calls == [False]
     calls.clear()
     assert isolation.run_child(["crash-alone"], 10, 0)[0] == -11 and calls == [False]
+    calls.clear()  # out of memory, whatever the exit code: the earlier logs' leftovers took some of the cap
+    assert isolation.run_child(["memory-after-others"], 10, 0)[0] == 0 and calls == [False, True]
