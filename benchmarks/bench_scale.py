@@ -1,11 +1,12 @@
 """Scaling on Dask (issue 14), each against its baseline in the same run:
 
-    python benchmarks/bench_scale.py [--logs 200] [--n 100000] [--duration 2000]
+    python benchmarks/bench_scale.py [--logs 2000] [--n 100000] [--duration 2000]
 
 1. batch calibrate of --logs logs: a LocalCluster of 2 workers against a plain sequential
    loop of the same tasks (--scheduler synchronous: each log's command in a child process,
    one after another), and against the same command run in this process log after log (the
-   per-log cost of the isolation is the difference: a child's fork, start and exit).
+   per-log cost of the isolation is the difference: the children's forks, starts and exits,
+   each child running up to replay.isolation.MAX_LOGS_PER_CHILD logs in turn).
 2. sweep of --n scenarios x --duration s with the 10 Hz controller: simulated seconds per
    wall second on 2 Dask workers against sim.montecarlo.run_block in this process (numba on
    both cores), and the peak memory of each worker.
@@ -46,7 +47,7 @@ def cli(*args, name: str | None = None) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--logs", type=int, default=200)
+    ap.add_argument("--logs", type=int, default=2000)
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--duration", type=float, default=2000.0)
     ap.add_argument("--block", type=int, default=500)
@@ -86,6 +87,7 @@ def bench_batch(a, d: Path) -> None:
         (logs / f"trial_{k:04d}.csv").write_bytes(data)
     files = sorted(logs.iterdir())
     from estimators.calibrate import calibrate
+    from replay.isolation import MAX_LOGS_PER_CHILD
     from replay.logs import read_log
 
     t0 = time.perf_counter()
@@ -112,8 +114,8 @@ def bench_batch(a, d: Path) -> None:
           f"it is, {cores * t_seq / CPU['seq']:.2f}x with none")
     print(f"  the command in this process, log after log: {t_pure:.1f} s ({t_pure / n * 1e3:.0f} ms a log; read_log + "
           f"calibrate alone {t_functions / n * 1e3:.0f} ms); so each log's isolation costs "
-          f"{(t_seq - t_pure) / n * 1e3:.0f} ms (a child forked from the forkserver ahead of its log, the batch's "
-          f"start included; goal <= 50 ms)")
+          f"{(t_seq - t_pure) / n * 1e3:.0f} ms (children forked from the forkserver, each running up to "
+          f"{MAX_LOGS_PER_CHILD} logs in turn, the batch's start included; goal <= 50 ms)")
     print(f"  2 workers reach {t_pure / t_dask:.0%} of the in-process command's throughput (goal >= 50 %)")
     if t_interp is not None:
         print(f"  a new interpreter per log instead (AUV_REPLAY_BATCH_SUBPROCESS=1): {t_interp:.1f} s, "
