@@ -133,3 +133,23 @@ def test_a_sweep_beyond_its_table_or_time_budget_is_refused_before_work(tmp_path
     args = ["sweep", "--vehicle", "medusa", "--n", "20", "--duration", "300", "--scheduler", "synchronous"]
     assert run_cli(*args, "--max-simulated", "5999", "-o", tmp_path / "c.parquet").returncode == 2
     assert run_cli(*args, "--max-simulated", "6000", "-o", tmp_path / "c.parquet").returncode == 0
+
+
+def test_the_files_sha256_is_recorded_where_asked_and_only_there(tmp_path):
+    """open_log hashes the log's files into attrs["sources"] by default (ingest, info and
+    reports record it, and it matches hashlib's digest of the bytes); read with
+    digests=False, as calibrate, fit and replay without a report read it, it records None."""
+    import hashlib
+    import json
+
+    from replay.logs import read_log
+
+    log = SAMPLES / "incident.mcap"
+    want = hashlib.sha256(log.read_bytes()).hexdigest()
+    assert read_log(log).attrs["sources"] == [{"path": str(log), "sha256": want}]
+    assert read_log(log, digests=False).attrs["sources"] == [{"path": str(log), "sha256": None}]
+    info = run_cli("info", log, "--json")
+    assert info.returncode == 0 and json.loads(info.stdout)["files"][0]["sha256"] == want
+    out = tmp_path / "t.parquet"
+    assert run_cli("ingest", log, "-o", out).returncode == 0
+    assert pd.read_parquet(out).attrs["sources"][0]["sha256"] == want

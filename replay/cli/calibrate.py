@@ -168,7 +168,7 @@ def run(log_paths, t_from, t_to, axis_deg, phase_k, report, as_json, log_opts) -
     if report is not None:
         check_output(report, REPORT_FORMATS, "--report", inputs=log_paths)
     progress = _slow_progress()
-    res = open_log_from(log_paths, **log_opts)
+    res = open_log_from(log_paths, **log_opts, digests=report is not None)
     progress(f"read {len(res.table):,} rows; finding the spiral phases and calibrating")
     if t_from is not None and t_to is not None and t_to <= t_from:
         raise BadInputError(f"--from {t_from} / --to {t_to}: the window is empty")

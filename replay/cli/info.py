@@ -24,7 +24,7 @@ def register(group):
         from ..info import render, summarise
 
         check_inputs(log_paths)
-        res = open_log_from(log_paths, **log_opts)
+        res = open_log_from(log_paths, **log_opts, digests=True)
         data = summarise(res, [Path(p) for p in log_paths], log_opts["max_gap"])
         if as_json:
             emit_json(data)

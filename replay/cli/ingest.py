@@ -28,7 +28,7 @@ def register(group):
 
         check_inputs(log_paths)
         out, suffix = check_output(output, (".parquet", ".csv"), inputs=log_paths)
-        res = open_log_from(log_paths, **log_opts)
+        res = open_log_from(log_paths, **log_opts, digests=True)
         df = res.table
         with atomic_path(out) as tmp:
             write_table(df, tmp, suffix)

@@ -87,7 +87,7 @@ def calibrated_phases(log_path: str) -> list[dict]:
 
     from ..logs import open_log
 
-    res = open_log([log_path])
+    res = open_log([log_path], digests=False)
     trial = estimate(trial_in_window, res.table)
     if trial is not None:
         out = [phase_json(r) for r in trial.phases]

@@ -105,12 +105,14 @@ def make_overrides(topics, columns, heading_units, time_units, origin, utm_zone,
                      max_gap_s=max_gap, pwm=ctx.meta.get("auv_replay.pwm") if ctx is not None else None)
 
 
-def open_log_from(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap):
-    """The log read with the log options."""
+def open_log_from(log_paths, topics, columns, heading_units, time_units, origin, utm_zone, max_gap,
+                  digests: bool = False):
+    """The log read with the log options; `digests` for a command that records its files'
+    SHA-256 (ingest, info, a report)."""
     from ..logs import open_log
 
     return open_log(list(log_paths), make_overrides(topics, columns, heading_units, time_units, origin, utm_zone,
-                                                    max_gap))
+                                                    max_gap), digests=digests)
 
 
 def deprecated(old: str, new: str, dest: str, **kwargs):

@@ -233,7 +233,8 @@ def run(o: dict) -> None:
     log_paths = o["log_paths"]
     progress(f"ingesting {', '.join(log_paths)}")
     res_log = open_log_from(log_paths, **{k: o[k] for k in ("topics", "columns", "heading_units", "time_units",
-                                                            "origin", "utm_zone", "max_gap")})
+                                                            "origin", "utm_zone", "max_gap")},
+                            digests=o.get("report") is not None)
     df = res_log.table
     if res_log.recovery.damaged:
         log.warning("damaged log: %s", df.attrs.get("recovery"))

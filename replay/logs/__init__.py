@@ -90,20 +90,24 @@ def check_paths(paths: list[Path], members: bool = True) -> None:
                             "file first")
 
 
-def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> LogResult:
-    """Read a log (a file, a split set of bags, or a folder) into the canonical table."""
+def open_log(paths: str | Path | list, overrides: Overrides | None = None, digests: bool = True) -> LogResult:
+    """Read a log (a file, a split set of bags, or a folder) into the canonical table. With
+    `digests`, its files are hashed (SHA-256, on a thread while the log is parsed) into the
+    table's attrs["sources"]; without, their "sha256" is None."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = [Path(p) for p in paths]
     overrides = overrides or Overrides()
     check_paths(paths)
     fmt = detect_format(paths)
-    from .table import start_hashing
+    from .table import DIGESTS, start_hashing
 
-    start_hashing([q for p in paths for q in (sorted(p.glob("*.bag")) + sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
+    if digests:
+        start_hashing([q for p in paths for q in (sorted(p.glob("*.bag")) + sorted(p.glob("*.db3")) + sorted(p.glob("*.mcap"))
                                               if p.is_dir() else [p])])
     if fmt != "ros1" and len(paths) > 1:
         raise BadInputError(f"{paths[1]}: only ROS 1 bags come as split sets; pass one {fmt} file")
+    token = DIGESTS.set(digests)
     try:
         if fmt == "mcap":
             from .mcaplog import read_mcap
@@ -139,6 +143,8 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
         raise BadInputError(f"{paths[0]}: too large or damaged to read into memory") from None
     except Exception as exc:  # any failure of a third-party parser on damaged input
         raise BadInputError(f"{paths[0]}: cannot read as {fmt}: {type(exc).__name__}: {exc}") from None
+    finally:
+        DIGESTS.reset(token)
     if len(table) == 0:
         raise BadInputError(f"{paths[0]}: no usable navigation samples")
     result = LogResult(table, topics, rec, fmt)
@@ -152,9 +158,10 @@ def open_log(paths: str | Path | list, overrides: Overrides | None = None) -> Lo
 on_open: list = []
 
 
-def read_log(paths, **overrides) -> pd.DataFrame:
-    """The canonical table of a log; keyword overrides as in `Overrides`."""
-    return open_log(paths, Overrides(**overrides)).table
+def read_log(paths, digests: bool = True, **overrides) -> pd.DataFrame:
+    """The canonical table of a log; keyword overrides as in `Overrides`; `digests` as in
+    `open_log`."""
+    return open_log(paths, Overrides(**overrides), digests=digests).table
 
 
 __all__ = ["read_log", "open_log", "check_paths", "Overrides", "LogResult", "TopicInfo", "CANONICAL_COLUMNS", "parse_role_map",

@@ -14,7 +14,7 @@ from ..errors import BadInputError
 from . import geo
 from .adapters import ADAPTERS, PORT_RE, STARBOARD_RE, Float64Adapter
 from .table import (BOUNDS, DEFAULT_MAX_GAP_S, Recovery, Stream, clean_times, detect_heading_units, drop_nonphysical,
-                    find_time_reset, merge, sha256)
+                    find_time_reset, merge, source_digest)
 
 UTC_EPOCH_FLOOR_NS = 946_684_800 * 10**9  # 2000-01-01: earlier "UTC" starts are relative clocks
 UNITS = {"x": "m", "y": "m", "psi": "rad", "u": "m/s", "v": "m/s", "r": "rad/s", "a_p": "%", "a_s": "%",
@@ -383,7 +383,7 @@ class _Assembly:
     def attrs(self, df, paths, fmt, plan, vehicle, metadata, recovery, utc_ns) -> dict:
         return {
             "format": fmt,
-            "sources": [{"path": str(p), "sha256": sha256(p)} for p in paths],
+            "sources": [{"path": str(p), "sha256": source_digest(p)} for p in paths],
             "start_utc_ns": utc_ns,
             "origin": {"lat": self.origin[0], "lon": self.origin[1]} if self.origin else None,
             "roles": {col: src for col, src in self.sources.items() if not col.startswith("role:")},

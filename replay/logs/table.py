@@ -11,6 +11,7 @@ u v [m/s body], r [rad/s], a_p a_s [%], lat lon [deg]. Merge rules, in one place
 """
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -109,6 +110,17 @@ def sha256(path: Path) -> str:
     key = (str(path), Path(path).stat().st_mtime_ns, Path(path).stat().st_size)
     fut = _HASHES.pop(key, None)
     return fut.result() if fut is not None else _sha256(Path(path))
+
+
+# whether the log being read records its files' digests (open_log's `digests`): a command that
+# records none does not hash (a 771 MB log's SHA-256 took 0.42 s of a core, longer than its parse)
+DIGESTS: contextvars.ContextVar[bool] = contextvars.ContextVar("auv_replay_digests", default=True)
+
+
+def source_digest(path: Path) -> str | None:
+    """The SHA-256 the table's attrs["sources"] records for `path`: None where the read was
+    asked for no digests."""
+    return sha256(path) if DIGESTS.get() else None
 
 
 # Physical bounds of the canonical columns (SI, after unit conversion; the heading also
