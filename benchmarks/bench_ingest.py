@@ -5,7 +5,9 @@ in the same run on files our own writers make:
                                       [--bag-messages 1000000] [--csv-rows 3600000] [--only CASES]
 
 1. odometry: nav_msgs/Odometry only, ours against mcap-ros2-support's generic decoder; GB/s
-   against a `readinto` of the same file (the disk/page-cache limit).
+   against a `readinto` of the same file (the disk/page-cache limit); then with the file's
+   SHA-256 on its thread, and the hash alone. Every case reads as calibrate, fit and replay
+   do (`digests=False`: no hash of the files).
 2. camera: the same navigation data with ~1 GB of camera images interleaved.
 3. mission: a mission MCAP from our writer (Odometry, NavSatFix, 2 x Float64, zstd), ours
    against rosbags' AnyReader + deserialize_cdr gathering the same fields into numpy.
@@ -73,13 +75,24 @@ def baseline(path: Path) -> tuple[int, float]:
     return n, time.perf_counter() - t0
 
 
-def ours(path: Path, reps: int = 3) -> tuple[int, float]:
+def ours(path: Path, reps: int = 3, digests: bool = False) -> tuple[int, float]:
+    """Rows and the best of `reps` reads, as calibrate, fit and replay read a log (no SHA-256
+    of its files unless `digests`, as ingest, info and reports read it)."""
     best = math.inf
     for _ in range(reps):
         t0 = time.perf_counter()
-        df = read_log(path)
+        df = read_log(path, digests=digests)
         best = min(best, time.perf_counter() - t0)
     return len(df), best
+
+
+def sha256_alone(path: Path) -> float:
+    import hashlib
+
+    t0 = time.perf_counter()
+    with open(path, "rb") as f:
+        hashlib.file_digest(f, "sha256")
+    return time.perf_counter() - t0
 
 
 def limit(path: Path) -> float:
@@ -179,7 +192,7 @@ def case_mission(d: Path, args) -> None:
     mission_file(path, args.mission_hours)
     n = _count_messages([path])
     read_log(path)
-    df, t_ours = _best(lambda: read_log(path))
+    df, t_ours = _best(lambda: read_log(path, digests=False))
     _, t_peer = _best(lambda: peer_mission(path), reps=1)
     print(f"mission MCAP ({path.stat().st_size / 1e6:.1f} MB, {n:,} messages): ours {n / t_ours:,.0f} msg/s "
           f"({t_ours:.2f} s), rosbags AnyReader {n / t_peer:,.0f} msg/s ({t_peer:.2f} s): {t_peer / t_ours:.2f}x ahead "
@@ -194,7 +207,7 @@ def case_ros1(d: Path, args) -> None:
     n = _count_messages(paths)
     size = sum(p.stat().st_size for p in paths)
     read_log(d / "bags")
-    _, t_ours = _best(lambda: read_log(d / "bags"), reps=2)
+    _, t_ours = _best(lambda: read_log(d / "bags", digests=False), reps=2)
     _, t_peer = _best(lambda: peer_ros1(paths), reps=1)
     print(f"ROS 1 bags ({len(paths)} files, {size / 1e6:.0f} MB, {n:,} messages): ours {n / t_ours:,.0f} msg/s "
           f"({t_ours:.2f} s), rosbags Reader + deserialize_ros1 {n / t_peer:,.0f} msg/s ({t_peer:.2f} s): "
@@ -222,7 +235,7 @@ def case_csv(d: Path, args) -> None:
     t_peer, t_ours = [], []
     for _ in range(5):
         t_peer.append(_best(peer, reps=1)[1])
-        t_ours.append(_best(lambda: read_log(path), reps=1)[1])
+        t_ours.append(_best(lambda: read_log(path, digests=False), reps=1)[1])
     ratios = sorted(o / p for o, p in zip(t_ours, t_peer))
     print(f"field CSV ({path.stat().st_size / 1e6:.0f} MB, {rows:,} rows): ours {min(t_ours):.2f} s, pandas read_csv + "
           f"to_datetime {min(t_peer):.2f} s (best of 5 in turns): {min(t_ours) / min(t_peer):.2f}x pandas' time; "
@@ -291,6 +304,11 @@ def main() -> None:
         print(f"Odometry ingest: ours {n_ours / t_ours:,.0f} msg/s ({t_ours:.2f} s, "
               f"{nav.stat().st_size / t_ours / 1e9:.2f} GB/s against {limit(nav):.2f} GB/s readinto; goal 1.5), "
               f"generic decoder {n_base / t_base:,.0f} msg/s ({t_base:.1f} s): {t_base / t_ours * n_ours / n_base:.1f}x")
+        _, t_dig = ours(nav, digests=True)
+        t_sha = min(sha256_alone(nav) for _ in range(3))
+        print(f"  with the file's SHA-256 (ingest, info, reports; on a thread beside the parse): {t_dig:.2f} s, "
+              f"{nav.stat().st_size / t_dig / 1e9:.2f} GB/s; the hash alone {t_sha:.2f} s, "
+              f"{nav.stat().st_size / t_sha / 1e9:.2f} GB/s (one core)")
         _, t_cam = ours(cam)
         print(f"with {args.camera_gb:g} GB of camera: {t_cam:.2f} s against {t_ours:.2f} s without: "
               f"{t_cam / t_ours:.2f}x as long")
