@@ -247,11 +247,15 @@ def decode_navsatfix(buf: np.ndarray, offsets: np.ndarray, length: int) -> dict[
     return out
 
 
+FLOAT64 = np.dtype([("enc", "<u4"), ("value", "<f8")])  # a std_msgs/Float64: encapsulation, then the double
+
+
 def decode_float64(buf: np.ndarray, offsets: np.ndarray, length: int) -> np.ndarray | None:
-    """The values of std_msgs/Float64 messages (4 bytes of encapsulation, then the double)."""
+    """The values of std_msgs/Float64 messages (4 bytes of encapsulation, then the double):
+    each message's 12 bytes as one item (two `get`s took 1.7 times as long)."""
     if length != 12:
         return None
-    msgs = Fields(buf, offsets)
-    if not np.all(msgs.get(0, "<u4") == ENCAPSULATION_U32):
+    msgs = Fields(buf, offsets).rows(0, FLOAT64)
+    if not np.all(msgs["enc"] == ENCAPSULATION_U32):
         return None
-    return msgs.get(4, "<f8")
+    return msgs["value"].copy()
