@@ -337,6 +337,24 @@ def _frames_next(buf, off: int, size: int) -> bool:
     return (op in KNOWN_OPS or op >= 0x80) and off + 9 + struct.unpack_from("<Q", buf, off + 1)[0] <= size
 
 
+def intact_records(buf, ref: ChunkRef) -> np.ndarray | None:
+    """An intact chunk's record bytes (inflated, CRC-checked), or None for any chunk that is
+    not (cut off, damaged, failing its CRC): `_chunk_records` then says what can be kept.
+    Touches nothing but the chunk's bytes, so it runs on a thread ahead of the decode."""
+    from .inflate import inflate
+
+    if ref.truncated:
+        return None
+    raw = memoryview(buf)[ref.data_off:ref.data_off + ref.data_len]
+    try:
+        data = inflate(ref.compression, raw, ref.uncompressed_size)
+        if ref.crc and crc32(data) != ref.crc:
+            return None
+    except Exception:  # noqa: BLE001 (damage of any kind: the careful path sorts it out)
+        return None
+    return np.frombuffer(data, dtype=np.uint8)
+
+
 def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> tuple[np.ndarray | None, bool]:
     """The chunk's record bytes, CRC-validated, and whether they are a salvage (no CRC); None
     (and counted) when nothing of it can be trusted.

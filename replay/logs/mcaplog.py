@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import mmap
+from collections import deque
 import os
 
 from pathlib import Path
@@ -23,7 +24,7 @@ from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .table import Recovery, Stream
 
 from .mcap_scan import (OP_CHANNEL, OP_MESSAGE, OP_SCHEMA, Listing, _chunk_records, _register, check_listings,
-                        chunk_record_list, index_listing, scan, walk_chunk)
+                        chunk_record_list, index_listing, intact_records, scan, walk_chunk)
 
 class McapLog:
     """An open MCAP file: topics, metadata, and decoding of chosen topics."""
@@ -173,10 +174,8 @@ class McapLog:
                 n_read += self._decode_group(group, in_file, chans, chan_ids, wanted, pieces)
             group, group_bytes, in_file = [], 0, []
 
-        for ref in self.scan.chunks:
-            if ref.channels is not None and not (ref.channels & set(chans)):
-                continue
-            data, salvaged = _chunk_records(self.buf, ref, rec)
+        wanted_chunks = [ref for ref in self.scan.chunks if ref.channels is None or ref.channels & set(chans)]
+        for ref, data, salvaged in self._inflated(wanted_chunks, rec):
             # the bytes read go from memory: a compressed chunk's now, an uncompressed one's
             # (its records are a view of them) once its group is decoded
             view = data is not None and ref.compression in ("", "none") and not salvaged
@@ -206,6 +205,46 @@ class McapLog:
                 rec.damaged = True  # not "intact": a message was lost
         rec.messages = n_read
         return {topic: _time_ordered(concat_streams(parts)) for topic, parts in pieces.items() if parts}, n_read
+
+    def _inflated(self, refs, rec):
+        """(chunk, its record bytes or None, salvaged) in order. An intact chunk of at most
+        GROUP_BYTES is inflated and CRC-checked on a thread, up to GROUP_BYTES ahead of the
+        decode: zstd and the CRC release the GIL, so a 771 MB Odometry log's CRC ran beside
+        its decode (its read 0.57 -> 0.47 s). A zstd log of 40 KB chunks gains little: the
+        thread waits for the GIL between chunks while the decode holds it. A chunk that is
+        not intact goes the careful way here (`_chunk_records`: what of it can be kept, and
+        the recovery's record of it), as it did before."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        pending: deque = deque()
+        ahead = 0
+        it = iter(refs)
+        with ThreadPoolExecutor(1, thread_name_prefix="auv-replay-inflate") as pool:
+            def fill():
+                nonlocal ahead
+                while ahead < GROUP_BYTES:
+                    ref = next(it, None)
+                    if ref is None:
+                        return
+                    size = max(int(ref.uncompressed_size or 0), 1)
+                    if size > GROUP_BYTES:  # inflated here when its turn comes: never two large chunks held
+                        pending.append((ref, None))
+                        continue
+                    pending.append((ref, pool.submit(intact_records, self.buf, ref)))
+                    ahead += size
+
+            fill()
+            while pending:
+                ref, fut = pending.popleft()
+                data = None
+                if fut is not None:
+                    ahead -= max(int(ref.uncompressed_size or 0), 1)
+                    data = fut.result()
+                fill()
+                if data is None:
+                    yield (ref, *_chunk_records(self.buf, ref, rec))
+                else:
+                    yield ref, data, False
 
     def _decode_group(self, group, in_file, chans, chan_ids, wanted, pieces) -> int:
         """Decode a group of chunks (each (data, Listing) or its walked records) into `pieces`,
