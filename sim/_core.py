@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .laws import LAW_COMMANDS, LAW_CONSTANT, LAW_DIRECTION, LAW_HOMING, LAW_NOMINAL
+from .laws import LAW_COMMANDS, LAW_CONSTANT, LAW_DIRECTION, LAW_HOMING
 
 # Indices into the parameter vector (sim.params.PARAM_NAMES order).
 _L, _MU, _MV, _MR, _K, _XU, _XUU, _YV, _YVV, _NR, _NRR = range(11)

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from . import _core
-from .laws import LAW_COMMANDS, CommandLaw, Mission
+from .laws import CommandLaw, Mission
 from .params import VehicleParams
 
 DEFAULT_CONTROLLER_RATE = 10.0
