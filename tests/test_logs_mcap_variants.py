@@ -156,6 +156,37 @@ def test_info_shows_indexed_and_read_counts_after_a_dropped_chunk(tmp_path):
     assert f"(read {t.read})" in text and "of the topics read" in text
 
 
+@pytest.mark.parametrize("damage", ["codec", "crc"])
+def test_a_run_of_zstd_chunks_with_one_damaged_reads_as_chunk_by_chunk(tmp_path, monkeypatch, damage):
+    """zstd chunks are inflated in runs by one call on a helper thread; a run holding one
+    damaged chunk gives the table and the recovery the chunk-by-chunk path gives (ZSTD_RUN
+    = 1 sends every chunk alone), with that one chunk lost: a flipped byte the codec finds,
+    or a chunk whose bytes inflate but fail their CRC (its stored CRC changed)."""
+    import replay.logs.mcaplog as ml
+
+    path = tmp_path / "z.mcap"
+    spec_mcap(path, n=2000, chunk_size=8192, compression="zstd")
+    buf = bytearray(path.read_bytes())
+    if damage == "codec":
+        off, length = chunk_offsets(path)[5]
+        buf[off + length - 20] ^= 0xFF
+    else:
+        from replay.logs.mcap_scan import scan
+
+        ref = scan(bytes(buf), len(buf), "z").chunks[5]
+        assert ref.crc  # the Writer stores each chunk's CRC; it sits 4 bytes before the compression's name
+        at = bytes(buf).rindex(struct.pack("<I", ref.crc), 0, ref.data_off)
+        buf[at] ^= 0x01
+    path.write_bytes(bytes(buf))
+    runs = open_log(path)
+    monkeypatch.setattr(ml, "ZSTD_RUN", 1)
+    alone = open_log(path)
+    assert runs.recovery.dropped_chunks == alone.recovery.dropped_chunks == 1
+    assert runs.recovery.details == alone.recovery.details
+    assert runs.table.equals(alone.table) and runs.table.attrs["recovery"] == alone.table.attrs["recovery"]
+    assert 0 < len(runs.table) < 2000
+
+
 def test_record_times_near_zero_are_not_called_utc(tmp_path):
     """Before: start_utc 1970-01-01T00:00:47Z."""
     path = tmp_path / "boot.mcap"

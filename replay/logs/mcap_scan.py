@@ -355,6 +355,32 @@ def intact_records(buf, ref: ChunkRef) -> np.ndarray | None:
     return np.frombuffer(data, dtype=np.uint8)
 
 
+def inflated_zstd(buf, refs: list[ChunkRef]) -> list[np.ndarray] | None:
+    """Intact zstd chunks' record bytes, not yet CRC-checked (`crc_ok`), by one call of
+    zstandard's multi_decompress_to_buffer, which holds no GIL for the whole run of chunks
+    (one call a chunk on a thread waited for the GIL between chunks, and gained nothing); each
+    output is the size the chunk declares, which `limit_for` bounds. None if any of them is
+    not intact: each then goes on its own."""
+    import zstandard
+
+    from .inflate import limit_for
+
+    try:
+        for ref in refs:
+            limit_for(ref.data_len, ref.uncompressed_size)
+        sizes = np.array([ref.uncompressed_size for ref in refs], dtype=np.uint64)
+        frames = [memoryview(buf)[ref.data_off:ref.data_off + ref.data_len] for ref in refs]
+        out = zstandard.ZstdDecompressor().multi_decompress_to_buffer(frames, decompressed_sizes=sizes.tobytes(),
+                                                                       threads=1)
+        return [np.frombuffer(out[i], dtype=np.uint8) for i in range(len(refs))]
+    except Exception:  # noqa: BLE001 (damage of any kind: each chunk alone, the careful way if need be)
+        return None
+
+
+def crc_ok(ref: ChunkRef, data: np.ndarray) -> bool:
+    return not ref.crc or crc32(data) == ref.crc
+
+
 def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> tuple[np.ndarray | None, bool]:
     """The chunk's record bytes, CRC-validated, and whether they are a salvage (no CRC); None
     (and counted) when nothing of it can be trusted.

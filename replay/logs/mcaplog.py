@@ -24,7 +24,8 @@ from .base import Overrides, TopicInfo, assemble, plan_roles, topics_seen
 from .table import Recovery, Stream
 
 from .mcap_scan import (OP_CHANNEL, OP_MESSAGE, OP_SCHEMA, Listing, _chunk_records, _register, check_listings,
-                        chunk_record_list, index_listing, intact_records, scan, walk_chunk)
+                        chunk_record_list, crc_ok, index_listing, inflated_zstd, intact_records, scan,
+                        walk_chunk)
 
 class McapLog:
     """An open MCAP file: topics, metadata, and decoding of chosen topics."""
@@ -207,39 +208,67 @@ class McapLog:
         return {topic: _time_ordered(concat_streams(parts)) for topic, parts in pieces.items() if parts}, n_read
 
     def _inflated(self, refs, rec):
-        """(chunk, its record bytes or None, salvaged) in order. An intact chunk of at most
-        GROUP_BYTES is inflated and CRC-checked on a thread, up to GROUP_BYTES ahead of the
-        decode: zstd and the CRC release the GIL, so a 771 MB Odometry log's CRC ran beside
-        its decode (its read 0.57 -> 0.47 s). A zstd log of 40 KB chunks gains little: the
-        thread waits for the GIL between chunks while the decode holds it. A chunk that is
-        not intact goes the careful way here (`_chunk_records`: what of it can be kept, and
-        the recovery's record of it), as it did before."""
+        """(chunk, its record bytes or None, salvaged) in order. Intact chunks of at most
+        GROUP_BYTES are inflated and CRC-checked on a thread, up to GROUP_BYTES ahead of the
+        decode: zstd and the CRC release the GIL.
+        - an uncompressed or lz4 chunk is a task of its own, CRC included (a 771 MB Odometry
+          log's read 0.57 -> 0.47 s);
+        - zstd chunks go in runs of up to ZSTD_RUN bytes, each one GIL-free call
+          (`inflated_zstd`), and their CRCs are checked here (one call a chunk, on the
+          thread, waited for the GIL between chunks: a 16 h log's 40 KB chunks gained
+          nothing; in runs its read took 0.404-0.459 s against 0.506-0.532 s).
+        A chunk that is not intact goes the careful way here (`_chunk_records`: what of it
+        can be kept, and the recovery's record of it), as it did before."""
         from concurrent.futures import ThreadPoolExecutor
 
+        # (chunk, its future or None: inflated here, its index in the future's list, its CRC checked here)
         pending: deque = deque()
         ahead = 0
         it = iter(refs)
+        held = None  # a chunk read from `it` that the run being built could not take
+
+        def size_of(ref):
+            return max(int(ref.uncompressed_size or 0), 1)
+
+        def zstd_run_member(ref):
+            return ref.compression == "zstd" and not ref.truncated and size_of(ref) <= ZSTD_RUN
+
         with ThreadPoolExecutor(1, thread_name_prefix="auv-replay-inflate") as pool:
             def fill():
-                nonlocal ahead
+                nonlocal ahead, held
                 while ahead < GROUP_BYTES:
-                    ref = next(it, None)
+                    ref, held = held or next(it, None), None
                     if ref is None:
                         return
-                    size = max(int(ref.uncompressed_size or 0), 1)
-                    if size > GROUP_BYTES:  # inflated here when its turn comes: never two large chunks held
-                        pending.append((ref, None))
+                    if size_of(ref) > GROUP_BYTES:  # inflated here when its turn comes: never two large chunks held
+                        pending.append((ref, None, 0, False))
                         continue
-                    pending.append((ref, pool.submit(intact_records, self.buf, ref)))
-                    ahead += size
+                    if not zstd_run_member(ref):
+                        pending.append((ref, pool.submit(lambda r: [intact_records(self.buf, r)], ref), 0, False))
+                        ahead += size_of(ref)
+                        continue
+                    run, run_bytes = [ref], size_of(ref)
+                    while run_bytes < ZSTD_RUN:
+                        nxt = next(it, None)
+                        if nxt is None or not zstd_run_member(nxt) or run_bytes + size_of(nxt) > ZSTD_RUN:
+                            held = nxt
+                            break
+                        run.append(nxt)
+                        run_bytes += size_of(nxt)
+                    fut = pool.submit(inflated_zstd, self.buf, run)
+                    pending.extend((r, fut, k, True) for k, r in enumerate(run))
+                    ahead += run_bytes
 
             fill()
             while pending:
-                ref, fut = pending.popleft()
+                ref, fut, k, check_here = pending.popleft()
                 data = None
                 if fut is not None:
-                    ahead -= max(int(ref.uncompressed_size or 0), 1)
-                    data = fut.result()
+                    ahead -= size_of(ref)
+                    got = fut.result()
+                    data = got[k] if got is not None else None
+                    if data is not None and check_here and not crc_ok(ref, data):
+                        data = None
                 fill()
                 if data is None:
                     yield (ref, *_chunk_records(self.buf, ref, rec))
@@ -448,6 +477,7 @@ def _resolve_listings(group: list, big: np.ndarray, base: np.ndarray, chan_ids: 
 
 
 GROUP_BYTES = 4 << 20  # chunks decoded together: most of the per-call saving, a bounded extra
+ZSTD_RUN = GROUP_BYTES  # zstd chunks inflated by one call of the helper thread (1 MiB runs: half the gain)
 
 
 def _json_or_text(value):
