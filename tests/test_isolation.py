@@ -119,3 +119,25 @@ def test_a_log_that_fails_after_others_is_run_again_alone(monkeypatch):
     assert isolation.run_child(["crash-alone"], 10, 0)[0] == -11 and calls == [False]
     calls.clear()  # out of memory, whatever the exit code: the earlier logs' leftovers took some of the cap
     assert isolation.run_child(["memory-after-others"], 10, 0)[0] == 0 and calls == [False, True]
+
+
+REALWORLD = Path(__file__).resolve().parents[1].parent / "shared" / "realworld"
+
+
+@pytest.mark.skipif(not (REALWORLD / "damaged").is_dir(), reason="../shared/realworld is absent")
+def test_damaged_real_logs_in_turn_get_the_rows_a_new_interpreter_gives(tmp_path, monkeypatch):
+    """The damaged copies of real recordings (cut, flipped bytes; ROS 1, rosbag2, MCAP), run
+    one after another in reused children, give the rows a new interpreter per log gives,
+    cell for cell but the wall time."""
+    import pandas as pd
+
+    from tests.conftest import run_cli
+
+    fork, fresh = tmp_path / "fork.parquet", tmp_path / "fresh.parquet"
+    assert run_cli("batch", "calibrate", REALWORLD / "damaged", "-o", fork, "--scheduler", "synchronous").returncode == 0
+    monkeypatch.setenv("AUV_REPLAY_BATCH_SUBPROCESS", "1")
+    assert run_cli("batch", "calibrate", REALWORLD / "damaged", "-o", fresh, "--scheduler", "synchronous").returncode == 0
+    a, b = (pd.read_parquet(p).drop(columns="wall_s").set_index("path").sort_index() for p in (fork, fresh))
+    assert len(a) == 11 and list(a.columns) == list(b.columns)
+    assert a.astype(str).equals(b.astype(str))
+    assert set(a.status) <= {"bad input", "too little data", "recovered", "ok"}
