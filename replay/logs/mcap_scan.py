@@ -337,6 +337,11 @@ def _frames_next(buf, off: int, size: int) -> bool:
     return (op in KNOWN_OPS or op >= 0x80) and off + 9 + struct.unpack_from("<Q", buf, off + 1)[0] <= size
 
 
+def crc_ok(ref: ChunkRef, data) -> bool:
+    """Whether inflated chunk bytes match the CRC the chunk stores (none stored: they do)."""
+    return not ref.crc or crc32(data) == ref.crc
+
+
 def intact_records(buf, ref: ChunkRef) -> np.ndarray | None:
     """An intact chunk's record bytes (inflated, CRC-checked), or None for any chunk that is
     not (cut off, damaged, failing its CRC): `_chunk_records` then says what can be kept.
@@ -348,7 +353,7 @@ def intact_records(buf, ref: ChunkRef) -> np.ndarray | None:
     raw = memoryview(buf)[ref.data_off:ref.data_off + ref.data_len]
     try:
         data = inflate(ref.compression, raw, ref.uncompressed_size)
-        if ref.crc and crc32(data) != ref.crc:
+        if not crc_ok(ref, data):
             return None
     except Exception:  # noqa: BLE001 (damage of any kind: the careful path sorts it out)
         return None
@@ -377,10 +382,6 @@ def inflated_zstd(buf, refs: list[ChunkRef]) -> list[np.ndarray] | None:
         return None
 
 
-def crc_ok(ref: ChunkRef, data: np.ndarray) -> bool:
-    return not ref.crc or crc32(data) == ref.crc
-
-
 def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> tuple[np.ndarray | None, bool]:
     """The chunk's record bytes, CRC-validated, and whether they are a salvage (no CRC); None
     (and counted) when nothing of it can be trusted.
@@ -397,7 +398,7 @@ def _chunk_records(buf, ref: ChunkRef, rec: Recovery) -> tuple[np.ndarray | None
             data = inflate(ref.compression, raw, ref.uncompressed_size, partial=True)
             return np.frombuffer(data, dtype=np.uint8), True
         data = inflate(ref.compression, raw, ref.uncompressed_size)
-        if ref.crc and crc32(data) != ref.crc:
+        if not crc_ok(ref, data):
             raise ValueError("CRC mismatch")
     except Exception as exc:  # zstd/lz4 errors, CRC mismatch: the chunk is lost, the rest is not
         rec.damaged = True
